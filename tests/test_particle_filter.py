@@ -1,0 +1,164 @@
+"""The composed belief update (Algorithm 1): equivalence, gradient routing, summaries, bad input."""
+
+import pytest
+import torch
+
+from dpfrl.belief import initial_belief, normalise_log_weights, reset_belief
+from dpfrl.particle_filter import BeliefConfig, ParticleFilter
+from dpfrl.summary import BeliefSummary
+
+OBS, ACT = 5, 3
+
+
+def make_filter(dtype=torch.float64, **overrides):
+    torch.manual_seed(0)
+    config = BeliefConfig(hidden_size=8, num_particles=overrides.pop("num_particles", 4), **overrides)
+    return ParticleFilter(config, OBS, ACT).to(dtype)
+
+
+def inputs(t=6, b=3, dtype=torch.float64, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(t, b, OBS, generator=g, dtype=dtype), torch.randn(t, b, ACT, generator=g, dtype=dtype)
+
+
+VARIANTS = [
+    {},
+    {"cell": "pflstm"},
+    {"activation": "relu"},
+    {"summary": "mean"},
+    {"summary": "gru"},
+    {"mgf_activation": "relu"},
+    {"mgf_output": "value"},
+    {"resample": False},
+    {"num_particles": 1},
+    {"fobs_input": "obs_action"},
+]
+
+
+@pytest.mark.parametrize("overrides", VARIANTS)
+def test_step_by_step_equals_unroll_with_reset(overrides):
+    pf = make_filter(**dict(overrides))
+    obs, act = inputs()
+    starts = torch.zeros(6, 3, dtype=torch.bool)
+    starts[0] = True
+    starts[3, 1] = True  # episode reset in the middle for env 1
+    belief0 = pf.initial_belief(3)
+    g1 = torch.Generator().manual_seed(42)
+    final, feats, _ = pf.unroll(belief0, obs, act, starts, g1)
+    g2 = torch.Generator().manual_seed(42)
+    belief, step_feats = belief0, []
+    for t in range(6):
+        belief = reset_belief(belief, starts[t])
+        belief, f = pf.step(belief, obs[t], act[t], g2)
+        step_feats.append(f)
+        torch.testing.assert_close(torch.logsumexp(belief.log_weights, -1), torch.zeros(3, dtype=torch.float64))
+    torch.testing.assert_close(torch.stack(step_feats), feats, rtol=0, atol=0)
+    torch.testing.assert_close(belief.particles, final.particles, rtol=0, atol=0)
+    assert feats.shape == (6, 3, pf.feature_size)
+    assert torch.isfinite(feats).all()
+
+
+def test_gradients_reach_fobs_through_resampled_weights_and_transition():
+    pf = make_filter(alpha=0.5)
+    obs, act = inputs()
+    starts = torch.zeros(6, 3, dtype=torch.bool)
+    _, feats, _ = pf.unroll(pf.initial_belief(3), obs, act, starts, torch.Generator().manual_seed(0))
+    feats.pow(2).sum().backward()
+    for name, p in pf.named_parameters():
+        if name.startswith(("compatibility", "transition")):
+            assert p.grad is not None, name
+            assert torch.isfinite(p.grad).all(), name
+            assert p.grad.abs().sum() > 0, name
+
+
+def test_fobs_gradient_comes_only_through_weights():
+    """f_obs only changes weights; with resampling at alpha=1 new weights are uniform, so the only
+    gradient path to f_obs left is through which particles... none: it must then be exactly zero."""
+    pf = make_filter(alpha=1.0)
+    obs, act = inputs(t=1)
+    _, feats, _ = pf.unroll(pf.initial_belief(3), obs, act, torch.zeros(1, 3, dtype=torch.bool))
+    feats.sum().backward()
+    assert pf.compatibility.h_proj.weight.grad is None or torch.all(pf.compatibility.h_proj.weight.grad == 0)
+
+
+def test_same_generator_seed_is_deterministic_and_noise_varies():
+    pf = make_filter()
+    obs, act = inputs()
+    starts = torch.zeros(6, 3, dtype=torch.bool)
+    a = pf.unroll(pf.initial_belief(3), obs, act, starts, torch.Generator().manual_seed(3))[1]
+    b = pf.unroll(pf.initial_belief(3), obs, act, starts, torch.Generator().manual_seed(3))[1]
+    c = pf.unroll(pf.initial_belief(3), obs, act, starts, torch.Generator().manual_seed(4))[1]
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_particles_diverge_from_identical_start():
+    pf = make_filter(resample=False)
+    obs, act = inputs(t=1)
+    belief, _ = pf.step(pf.initial_belief(3), obs[0], act[0], torch.Generator().manual_seed(0))
+    assert belief.particles.std(dim=1).min() > 0
+
+
+def test_mgf_equals_direct_computation_for_small_values():
+    summary = BeliefSummary("mgf", 4, num_features=6, mgf_output="value").double()
+    g = torch.Generator().manual_seed(0)
+    h = 0.3 * torch.randn(2, 5, 4, generator=g, dtype=torch.float64)
+    log_w = normalise_log_weights(torch.randn(2, 5, generator=g, dtype=torch.float64))
+    w = log_w.exp()
+    v = summary.locations.weight  # [m, H]
+    direct = (w[..., None] * torch.exp(h @ v.T)).sum(1)
+    out = summary(h, log_w)
+    torch.testing.assert_close(out[:, :4], (w[..., None] * h).sum(1))
+    torch.testing.assert_close(out[:, 4:], direct)
+    log_summary = BeliefSummary("mgf", 4, num_features=6).double()
+    log_summary.load_state_dict(summary.state_dict())
+    torch.testing.assert_close(log_summary(h, log_w)[:, 4:], direct.log())
+
+
+@pytest.mark.parametrize("output", ["log", "value"])
+def test_mgf_finite_for_large_particles_and_tiny_weights(output):
+    summary = BeliefSummary("mgf", 4, num_features=16, mgf_output=output)
+    h = 100 * torch.randn(3, 5, 4)
+    log_w = normalise_log_weights(torch.tensor([[0.0, -80.0, -80.0, -80.0, -80.0]] * 3))
+    h.requires_grad_(True)
+    out = summary(h, log_w)
+    assert torch.isfinite(out).all()
+    out.sum().backward()
+    assert torch.isfinite(h.grad).all()
+
+
+def test_float32_and_k1_everywhere():
+    pf = make_filter(dtype=torch.float32, num_particles=1)
+    obs, act = inputs(dtype=torch.float32)
+    _, feats, logw = pf.unroll(pf.initial_belief(3), obs, act, torch.zeros(6, 3, dtype=torch.bool))
+    assert feats.dtype == torch.float32 and torch.all(logw == 0)
+
+
+def test_bad_inputs_raise_value_errors():
+    pf = make_filter()
+    belief = pf.initial_belief(3)
+    obs, act = inputs(t=1)
+    with pytest.raises(ValueError, match="obs_code"):
+        pf.step(belief, obs[0, :, :2], act[0])
+    with pytest.raises(ValueError, match="action_code"):
+        pf.step(belief, obs[0], act[0, :2])
+    bad = obs[0].clone()
+    bad[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="obs_code.*finite"):
+        pf.step(belief, bad, act[0])
+    with pytest.raises(ValueError, match="belief"):
+        pf.step(initial_belief(3, 2, 8, dtype=torch.float64), obs[0], act[0])
+    with pytest.raises(ValueError, match="num_particles"):
+        BeliefConfig(num_particles=0)
+    with pytest.raises(ValueError, match="alpha"):
+        BeliefConfig(alpha=2.0)
+    with pytest.raises(ValueError, match="summary"):
+        ParticleFilter(BeliefConfig(summary="max"), OBS, ACT)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_step_matches_shapes():
+    pf = make_filter(dtype=torch.float32).cuda()
+    obs, act = inputs(dtype=torch.float32)
+    g = torch.Generator(device="cuda").manual_seed(0)
+    _, feats, _ = pf.unroll(pf.initial_belief(3), obs.cuda(), act.cuda(), torch.zeros(6, 3, dtype=torch.bool).cuda(), g)
+    assert feats.is_cuda and torch.isfinite(feats).all()
