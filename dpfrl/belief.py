@@ -20,8 +20,10 @@ import torch
 __all__ = [
     "ParticleBelief",
     "check_alpha",
+    "draw_uniforms",
     "effective_sample_size",
     "initial_belief",
+    "multinomial_from_uniforms",
     "normalise_log_weights",
     "reset_belief",
     "soft_resample",
@@ -133,7 +135,10 @@ def check_alpha(alpha: float) -> float:
 
 
 def soft_resample(
-    belief: ParticleBelief, alpha: float, generator: torch.Generator | None = None
+    belief: ParticleBelief,
+    alpha: float,
+    generator: torch.Generator | None = None,
+    uniforms: torch.Tensor | None = None,
 ) -> ParticleBelief:
     """Soft-resampling (paper Eq. 5): K draws per env from q = alpha*w + (1-alpha)/K.
 
@@ -146,14 +151,35 @@ def soft_resample(
         belief: the belief to resample; its log-weights must be normalised.
         alpha: trade-off in [0, 1] between the particle weights and a uniform proposal.
         generator: optional torch.Generator (on the belief's device) for reproducible draws.
+        uniforms: optional pre-drawn U(0,1) numbers ``[B, K]``; draw j picks the index whose cumulative
+            proposal mass first exceeds ``uniforms[:, j]`` (inverse-CDF multinomial sampling). Replaying
+            stored uniforms makes a recomputation of a rollout exact.
     """
     alpha = check_alpha(alpha)
     log_q = _log_proposal(belief.log_weights, alpha)
-    k = belief.num_particles
-    index = torch.multinomial(log_q.detach().exp(), k, replacement=True, generator=generator)
+    if uniforms is None:
+        uniforms = draw_uniforms(belief.num_envs, belief.num_particles, belief.log_weights, generator)
+    index = multinomial_from_uniforms(log_q.detach().exp(), uniforms)
     particles = torch.gather(belief.particles, 1, index[:, :, None].expand(-1, -1, belief.particles.shape[2]))
     new_log_w = torch.gather(belief.log_weights - log_q, 1, index)
     return ParticleBelief(particles, normalise_log_weights(new_log_w))
+
+
+def draw_uniforms(
+    num_envs: int, num_particles: int, like: torch.Tensor, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """The U(0, 1) draws ``[B, K]`` one soft-resampling step consumes."""
+    return torch.rand(num_envs, num_particles, generator=generator, device=like.device, dtype=like.dtype)
+
+
+def multinomial_from_uniforms(probs: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
+    """Indices ``[B, N]`` drawn with replacement from ``probs [B, K]`` by inverting the CDF at ``uniforms``."""
+    if uniforms.shape[0] != probs.shape[0] or uniforms.dim() != 2:
+        raise ValueError(f"uniforms: expected shape [B, N] with B = {probs.shape[0]}, got {tuple(uniforms.shape)}")
+    cdf = torch.cumsum(probs, dim=-1)
+    cdf = cdf / cdf[:, -1:]
+    index = torch.searchsorted(cdf, uniforms.contiguous(), right=True)
+    return index.clamp_(max=probs.shape[-1] - 1)
 
 
 def _log_proposal(log_weights: torch.Tensor, alpha: float) -> torch.Tensor:

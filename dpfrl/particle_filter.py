@@ -11,16 +11,42 @@ the envs whose episode starts at a step *before* that step's update, so a step-b
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
 
-from dpfrl.belief import ParticleBelief, check_alpha, initial_belief, reset_belief, soft_resample
+from dpfrl.belief import (
+    ParticleBelief,
+    check_alpha,
+    draw_uniforms,
+    initial_belief,
+    reset_belief,
+    soft_resample,
+)
 from dpfrl.compatibility import CompatibilityFunction
 from dpfrl.summary import BeliefSummary
 from dpfrl.transition import make_transition
 
-__all__ = ["BeliefConfig", "ParticleFilter"]
+__all__ = ["BeliefConfig", "ParticleFilter", "StepNoise"]
+
+
+class StepNoise(NamedTuple):
+    """The random numbers one belief step consumes: transition N(0,1) ``[B,K,H]``, resampling U(0,1) ``[B,K]``.
+
+    Stored in rollouts so that re-running a window for the gradient reproduces the acting belief exactly.
+    Sequences stack a leading time axis.
+    """
+
+    transition: torch.Tensor
+    uniforms: torch.Tensor
+
+    def at(self, t: int) -> StepNoise:
+        return StepNoise(self.transition[t], self.uniforms[t])
+
+    def index_envs(self, index) -> StepNoise:
+        """Select envs on the batch axis (axis 1 of a [T, B, ...] sequence)."""
+        return StepNoise(self.transition[:, index], self.uniforms[:, index])
 
 
 @dataclass(frozen=True)
@@ -102,23 +128,35 @@ class ParticleFilter(nn.Module):
             device=device or ref.device, dtype=dtype or ref.dtype,
         )
 
+    def draw_noise(self, num_envs: int, like: torch.Tensor, generator: torch.Generator | None = None) -> StepNoise:
+        """Draw the noise of one step (transition first, then resampling uniforms)."""
+        k, h = self.config.num_particles, self.transition.hidden_size
+        eps = torch.randn(num_envs, k, h, generator=generator, device=like.device, dtype=like.dtype)
+        return StepNoise(eps, draw_uniforms(num_envs, k, like, generator))
+
     def step(
         self,
         belief: ParticleBelief,
         obs_code: torch.Tensor,
         action_code: torch.Tensor,
         generator: torch.Generator | None = None,
+        noise: StepNoise | None = None,
     ) -> tuple[ParticleBelief, torch.Tensor]:
-        """One update b_{t-1} -> b_t with ``obs_code [B, Do]`` and ``action_code [B, Da]``."""
+        """One update b_{t-1} -> b_t with ``obs_code [B, Do]`` and ``action_code [B, Da]``.
+
+        Random numbers come from ``noise`` when given, else they are drawn from ``generator``.
+        """
         self._check_inputs(belief, obs_code, action_code)
+        if noise is None:
+            noise = self.draw_noise(belief.num_envs, belief.particles, generator)
         x = torch.cat([obs_code, action_code], dim=-1)
-        particles = self.transition(belief.particles, x, generator)
+        particles = self.transition(belief.particles, x, noise=noise.transition)
         fobs_x = x if self.config.fobs_input == "obs_action" else obs_code
         belief = self.compatibility(
             ParticleBelief(particles, belief.log_weights), self.transition.hidden(particles), fobs_x
         )
         if self.config.resample:
-            belief = soft_resample(belief, self.config.alpha, generator)
+            belief = soft_resample(belief, self.config.alpha, uniforms=noise.uniforms)
         features = self.summary(self.transition.hidden(belief.particles), belief.log_weights)
         return belief, features
 
@@ -129,10 +167,12 @@ class ParticleFilter(nn.Module):
         action_codes: torch.Tensor,
         episode_starts: torch.Tensor,
         generator: torch.Generator | None = None,
+        noise: StepNoise | None = None,
     ) -> tuple[ParticleBelief, torch.Tensor, torch.Tensor]:
         """Run T steps; returns (final belief, features [T,B,F], log-weights [T,B,K]).
 
-        ``episode_starts [T, B]`` resets the belief of those envs before step t's update.
+        ``episode_starts [T, B]`` resets the belief of those envs before step t's update; ``noise`` is an
+        optional stored ``StepNoise`` sequence ``[T, ...]`` to replay.
         """
         if obs_codes.dim() != 3 or episode_starts.shape != obs_codes.shape[:2]:
             raise ValueError(
@@ -142,7 +182,8 @@ class ParticleFilter(nn.Module):
         features, log_weights = [], []
         for t in range(obs_codes.shape[0]):
             belief = reset_belief(belief, episode_starts[t])
-            belief, feat = self.step(belief, obs_codes[t], action_codes[t], generator)
+            step_noise = noise.at(t) if noise is not None else None
+            belief, feat = self.step(belief, obs_codes[t], action_codes[t], generator, step_noise)
             features.append(feat)
             log_weights.append(belief.log_weights)
         return belief, torch.stack(features), torch.stack(log_weights)

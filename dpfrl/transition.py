@@ -30,12 +30,18 @@ __all__ = ["PFGRUCell", "PFLSTMCell", "TransitionCell", "make_transition"]
 _ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu}
 
 
-def _noise(shape: torch.Size, like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-    return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+def _noise(like: torch.Tensor, generator: torch.Generator | None, noise: torch.Tensor | None) -> torch.Tensor:
+    if noise is not None:
+        return noise
+    return torch.randn(like.shape, generator=generator, device=like.device, dtype=like.dtype)
 
 
 class TransitionCell(nn.Module):
-    """Common interface: ``forward(particles [B,K,S], x [B,D], generator) -> particles [B,K,S]``."""
+    """Common interface: ``forward(particles [B,K,S], x [B,D], generator, noise) -> particles [B,K,S]``.
+
+    ``noise`` (optional) is the standard normal draw ``[B, K, H]`` of the step; without it one is drawn
+    from ``generator``.
+    """
 
     hidden_size: int
     state_size: int
@@ -62,7 +68,11 @@ class PFGRUCell(TransitionCell):
         self.n_proj = nn.Linear(hidden_size, hidden_size, bias=False)  # n part from r * h
 
     def forward(
-        self, particles: torch.Tensor, x: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        particles: torch.Tensor,
+        x: torch.Tensor,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         h = particles
         xz, xr, xs, xn = self.x_proj(x)[:, None, :].chunk(4, dim=-1)
@@ -70,7 +80,7 @@ class PFGRUCell(TransitionCell):
         z = torch.sigmoid(xz + hz)
         r = torch.sigmoid(xr + hr)
         std = F.softplus(xs + hs) + self.min_std
-        n = self.n_proj(r * h) + xn + std * _noise(h.shape, h, generator)
+        n = self.n_proj(r * h) + xn + std * _noise(h, generator, noise)
         return (1.0 - z) * _ACTIVATIONS[self.activation](n) + z * h
 
 
@@ -88,13 +98,17 @@ class PFLSTMCell(TransitionCell):
         self.h_proj = nn.Linear(hidden_size, 5 * hidden_size, bias=False)
 
     def forward(
-        self, particles: torch.Tensor, x: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        particles: torch.Tensor,
+        x: torch.Tensor,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         h, c = particles.chunk(2, dim=-1)
         gates = self.x_proj(x)[:, None, :] + self.h_proj(h)
         i, f, o, g, s = gates.chunk(5, dim=-1)
         std = F.softplus(s) + self.min_std
-        g = g + std * _noise(g.shape, g, generator)
+        g = g + std * _noise(h, generator, noise)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
         return torch.cat([h, c], dim=-1)

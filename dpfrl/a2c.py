@@ -1,0 +1,56 @@
+"""A2C update (paper Sec. 4, authors' code): n-step returns, L = L_pi + lambda_V L_V - lambda_H H.
+
+Truncated BPTT: the loss is taken on the newest rollout, and the gradient flows back through the whole
+window of ``bptt_steps`` (the last few rollouts), recomputed from the state stored at the window start with
+the stored noise. No autograd graph outlives an optimizer step.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from dpfrl.actor_critic import ActorCritic
+from dpfrl.config import AlgoConfig
+from dpfrl.returns import n_step_returns, valid_mask
+from dpfrl.storage import Rollout, concat_window
+
+__all__ = ["NonFiniteError", "a2c_loss", "apply_gradients"]
+
+
+class NonFiniteError(RuntimeError):
+    """A loss or gradient became NaN or inf."""
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return (x * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def a2c_loss(model: ActorCritic, window: list[Rollout], cfg: AlgoConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """The A2C loss of the newest rollout of ``window`` and its named terms."""
+    current = window[-1]
+    start_state, obs, actions, starts, noise = concat_window(window)
+    out = model.evaluate_sequence(start_state, obs, actions, starts, noise)
+    t = current.rewards.shape[0]
+    log_prob, entropy, values = out["log_prob"][-t:], out["entropy"][-t:], out["value"][-t:]
+    returns = n_step_returns(current.rewards, current.values, current.terminated, current.truncated, cfg.gamma)
+    mask = valid_mask(current.prev_done, current.terminated, current.truncated, dtype=values.dtype)
+    advantages = returns - values
+    value_loss = masked_mean(advantages.pow(2), mask)
+    policy_loss = -masked_mean(advantages.detach() * log_prob, mask)
+    entropy_mean = masked_mean(entropy, mask)
+    loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy_mean
+    terms = {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean}
+    return loss, {k: float(v.detach()) for k, v in terms.items()}
+
+
+def apply_gradients(model, optimizer, loss: torch.Tensor, max_grad_norm: float) -> float:
+    """Backward, clip the global norm, step; raise NonFiniteError (before stepping) on NaN/inf."""
+    if not torch.isfinite(loss):
+        raise NonFiniteError(f"non-finite loss ({float(loss)})")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_grad_norm)
+    if not torch.isfinite(grad_norm):
+        raise NonFiniteError(f"non-finite gradient norm ({float(grad_norm)})")
+    optimizer.step()
+    return float(grad_norm)

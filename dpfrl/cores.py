@@ -1,0 +1,138 @@
+"""Memory cores: what turns encoded observations and actions into policy features, with explicit state.
+
+A core has ``initial_state(B)``, ``reset(state, mask)``, ``draw_noise(B, like, generator)`` and
+``step(state, obs_code, action_code, noise) -> (state, features, ess)``. The three cores are
+configurations of the same policy: the DPFRL particle filter (state: ``ParticleBelief``), the GRU
+baseline (state: ``[B, H]``) and a memoryless feed-forward policy (state: an empty ``[B, 0]`` tensor).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from torch import nn
+
+from dpfrl.belief import ParticleBelief, reset_belief
+from dpfrl.particle_filter import BeliefConfig, ParticleFilter, StepNoise
+
+__all__ = ["Core", "FeedForwardCore", "GRUCore", "ParticleCore", "select_envs", "state_to_tensors", "tensors_to_state"]
+
+
+class Core(nn.Module):
+    feature_size: int
+    uses_action: bool = True
+
+    def draw_noise(self, num_envs: int, like: torch.Tensor, generator: torch.Generator | None) -> StepNoise | None:
+        return None
+
+
+class ParticleCore(Core):
+    """The DPFRL belief (paper Algorithm 1) as a policy core."""
+
+    def __init__(self, config: BeliefConfig, obs_size: int, action_size: int):
+        super().__init__()
+        self.filter = ParticleFilter(config, obs_size, action_size)
+        self.feature_size = self.filter.feature_size
+
+    def initial_state(self, num_envs: int) -> ParticleBelief:
+        return self.filter.initial_belief(num_envs)
+
+    def reset(self, state: ParticleBelief, mask: torch.Tensor) -> ParticleBelief:
+        return reset_belief(state, mask)
+
+    def draw_noise(self, num_envs, like, generator):
+        return self.filter.draw_noise(num_envs, like, generator)
+
+    def step(self, state, obs_code, action_code, noise):
+        belief, features = self.filter.step(state, obs_code, action_code, noise=noise)
+        return belief, features, belief.effective_sample_size()
+
+
+class GRUCore(Core):
+    """The GRU policy baseline: ``h_t = GRUCell([enc(o_t), enc(a_{t-1})], h_{t-1})``."""
+
+    def __init__(self, hidden_size: int, obs_size: int, action_size: int):
+        super().__init__()
+        self.cell = nn.GRUCell(obs_size + action_size, hidden_size)
+        self.hidden_size = self.feature_size = hidden_size
+
+    def initial_state(self, num_envs: int) -> torch.Tensor:
+        ref = self.cell.weight_ih
+        return torch.zeros(num_envs, self.hidden_size, device=ref.device, dtype=ref.dtype)
+
+    def reset(self, state: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return state * (~mask.to(torch.bool)).to(state.dtype)[:, None]
+
+    def step(self, state, obs_code, action_code, noise):
+        h = self.cell(torch.cat([obs_code, action_code], dim=-1), state)
+        return h, h, torch.ones(h.shape[0], device=h.device, dtype=h.dtype)
+
+
+class FeedForwardCore(Core):
+    """A memoryless policy: features are the current observation encoding only."""
+
+    uses_action = False
+
+    def __init__(self, obs_size: int):
+        super().__init__()
+        self.feature_size = obs_size
+        self.register_buffer("_ref", torch.zeros(()))
+
+    def initial_state(self, num_envs: int) -> torch.Tensor:
+        return torch.zeros(num_envs, 0, device=self._ref.device, dtype=self._ref.dtype)
+
+    def reset(self, state, mask):
+        return state
+
+    def step(self, state, obs_code, action_code, noise):
+        return state, obs_code, torch.ones(obs_code.shape[0], device=obs_code.device, dtype=obs_code.dtype)
+
+
+def select_envs(state: Any, index) -> Any:
+    """The state of a subset of envs (works for beliefs, tensors and namedtuples of them)."""
+    if isinstance(state, ParticleBelief):
+        return state.index_envs(index)
+    if isinstance(state, torch.Tensor):
+        return state[index]
+    if isinstance(state, tuple):
+        return type(state)(*(select_envs(s, index) for s in state))
+    raise TypeError(f"unsupported state type {type(state)}")
+
+
+def detach_state(state: Any) -> Any:
+    if isinstance(state, ParticleBelief):
+        return state.detach()
+    if isinstance(state, torch.Tensor):
+        return state.detach()
+    return type(state)(*(detach_state(s) for s in state))
+
+
+def state_to_tensors(state: Any) -> dict[str, torch.Tensor]:
+    """Flatten a state into named tensors (checkpoints load with ``weights_only=True``)."""
+    if isinstance(state, ParticleBelief):
+        return {"particles": state.particles, "log_weights": state.log_weights}
+    if isinstance(state, torch.Tensor):
+        return {"tensor": state}
+    out = {}
+    for name, value in zip(state._fields, state, strict=True):
+        out.update({f"{name}.{k}": v for k, v in state_to_tensors(value).items()})
+    return out
+
+
+def tensors_to_state(template: Any, tensors: dict[str, torch.Tensor]) -> Any:
+    """Inverse of :func:`state_to_tensors`, shaped like ``template``."""
+    if isinstance(template, ParticleBelief):
+        return ParticleBelief(tensors["particles"], tensors["log_weights"])
+    if isinstance(template, torch.Tensor):
+        return tensors["tensor"]
+    parts = []
+    for name, value in zip(template._fields, template, strict=True):
+        sub = {k[len(name) + 1 :]: v for k, v in tensors.items() if k.startswith(name + ".")}
+        parts.append(tensors_to_state(value, sub))
+    return type(template)(*parts)
+
+
+def replace_hidden(config: BeliefConfig, hidden_size: int) -> BeliefConfig:
+    return dataclasses.replace(config, hidden_size=hidden_size)

@@ -1,0 +1,31 @@
+"""Environments used by DPFRL; importing this package registers them with gymnasium."""
+
+import gymnasium
+
+from dpfrl.envs.cue_memory import CueMemoryEnv, CueMemoryVecEnv
+from dpfrl.envs.mountain_hike import MountainHikeEnv, MountainHikeVecEnv, render_trajectory, reward_map
+
+__all__ = [
+    "CueMemoryEnv",
+    "CueMemoryVecEnv",
+    "MountainHikeEnv",
+    "MountainHikeVecEnv",
+    "render_trajectory",
+    "reward_map",
+]
+
+if "dpfrl/MountainHike-v0" not in gymnasium.registry:
+    # kwargs (noise_length, obs_noise_std, max_steps, ...) pass through gymnasium.make / make_vec
+    gymnasium.register(
+        id="dpfrl/MountainHike-v0",
+        entry_point="dpfrl.envs.mountain_hike:MountainHikeEnv",
+        vector_entry_point="dpfrl.envs.mountain_hike:MountainHikeVecEnv",
+    )
+
+if "dpfrl/CueMemory-v0" not in gymnasium.registry:
+    # kwargs (delay, num_cues, obs_noise) pass through gymnasium.make / make_vec
+    gymnasium.register(
+        id="dpfrl/CueMemory-v0",
+        entry_point="dpfrl.envs.cue_memory:CueMemoryEnv",
+        vector_entry_point="dpfrl.envs.cue_memory:CueMemoryVecEnv",
+    )

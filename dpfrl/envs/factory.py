@@ -1,0 +1,101 @@
+"""Build the training vector env named by an EnvConfig, with the info convention the trainer reads.
+
+Every vector env the trainer uses follows gymnasium's NEXT_STEP autoreset and reports finished
+*scoring* episodes in ``info["episode_return"]``, ``info["episode_done"]`` and ``info["episode_length"]``
+(arrays over envs). Our own envs do so natively; ``gym:<id>`` envs get :class:`EpisodeStatistics`.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["ENV_FAMILIES", "EnvError", "EpisodeStatistics", "make_vec_env"]
+
+ENV_FAMILIES = ("mountain-hike", "cue-memory", "flickering-atari", "gym:<id>")
+
+
+class EnvError(ValueError):
+    """A bad environment name or option (the CLI prints it on one line and exits with code 2)."""
+
+
+def _env_class(name: str):
+    if name == "mountain-hike":
+        from dpfrl.envs.mountain_hike import MountainHikeVecEnv
+
+        return MountainHikeVecEnv
+    if name == "cue-memory":
+        from dpfrl.envs.cue_memory import CueMemoryVecEnv
+
+        return CueMemoryVecEnv
+    if name == "flickering-atari":
+        try:
+            from dpfrl.envs.atari import FlickeringAtariVecEnv
+        except ImportError as exc:
+            raise EnvError(f"flickering-atari needs the atari extra: pip install 'dpfrl[atari]' ({exc})") from None
+        return FlickeringAtariVecEnv
+    raise EnvError(f"unknown env {name!r}; known: {', '.join(ENV_FAMILIES)}")
+
+
+def check_options(cls, options: dict[str, Any], name: str) -> None:
+    params = inspect.signature(cls.__init__).parameters
+    known = [p for p in params if p not in ("self", "num_envs", "seed")]
+    for key in options:
+        if key not in known:
+            raise EnvError(f"unknown option {key!r} for env {name!r}; known options: {', '.join(known)}")
+
+
+def make_vec_env(name: str, options: dict[str, Any], num_envs: int, seed: int) -> gym.vector.VectorEnv:
+    """The vector env for ``name`` with ``options``; ``seed`` seeds every env's own generator."""
+    if name.startswith("gym:"):
+        return _make_gym(name[4:], options, num_envs)
+    cls = _env_class(name)
+    check_options(cls, options, name)
+    try:
+        return cls(num_envs=num_envs, seed=seed, **options)
+    except (TypeError, ValueError) as exc:
+        raise EnvError(f"env {name!r}: {exc}") from None
+
+
+def _make_gym(env_id: str, options: dict[str, Any], num_envs: int) -> gym.vector.VectorEnv:
+    import dpfrl.envs  # noqa: F401  (registers dpfrl/* ids)
+
+    if env_id not in gym.registry:
+        raise EnvError(f"unknown Gymnasium id {env_id!r}; check `gymnasium.pprint_registry()`")
+    try:
+        env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync", **options)
+    except TypeError as exc:
+        raise EnvError(f"env gym:{env_id}: {exc}") from None
+    return EpisodeStatistics(env)
+
+
+class EpisodeStatistics(gym.vector.VectorWrapper):
+    """Adds the episode_return / episode_done / episode_length info arrays (NEXT_STEP autoreset)."""
+
+    def __init__(self, env: gym.vector.VectorEnv):
+        super().__init__(env)
+        self._returns = np.zeros(env.num_envs)
+        self._lengths = np.zeros(env.num_envs, dtype=np.int64)
+        self._autoreset = np.zeros(env.num_envs, dtype=bool)
+
+    def reset(self, **kwargs):
+        self._returns[:] = 0
+        self._lengths[:] = 0
+        self._autoreset[:] = False
+        return self.env.reset(**kwargs)
+
+    def step(self, actions):
+        obs, rew, term, trunc, info = self.env.step(actions)
+        live = ~self._autoreset
+        self._returns = np.where(live, self._returns + rew, 0.0)
+        self._lengths = np.where(live, self._lengths + 1, 0)
+        done = (term | trunc) & live
+        info = dict(info)
+        info["episode_return"] = np.where(done, self._returns, 0.0)
+        info["episode_done"] = done
+        info["episode_length"] = np.where(done, self._lengths, 0)
+        self._autoreset = term | trunc
+        return obs, rew, term, trunc, info

@@ -1,0 +1,241 @@
+"""The training loop: collect a rollout, update (A2C or PPO), log, checkpoint; resumable bit for bit.
+
+Shape of the loop (Stable-Baselines3 style): ``collect()`` -> ``update(rollout)`` -> log/checkpoint. A2C
+and PPO differ only in the update. Everything that decides the future of a run lives in the checkpoint:
+model, optimizer, the torch generator (belief noise and action sampling), the envs' own generators and
+state (when the env supports snapshots), the live beliefs, the pending noise, the truncated-BPTT window,
+the episode statistics and the counters.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from dpfrl.a2c import a2c_loss, apply_gradients
+from dpfrl.actor_critic import ActorCritic, PolicyState
+from dpfrl.checkpoint import save_checkpoint
+from dpfrl.config import TrainConfig
+from dpfrl.cores import state_to_tensors, tensors_to_state
+from dpfrl.envs.factory import make_vec_env
+from dpfrl.envs.state import env_state, load_env_state
+from dpfrl.logger import EpisodeStats, RunLogger
+from dpfrl.particle_filter import StepNoise
+from dpfrl.ppo import ppo_update
+from dpfrl.storage import Rollout, RolloutBuilder
+
+__all__ = ["Trainer", "build_model", "make_optimizer", "resolve_device"]
+
+
+def resolve_device(name: str) -> torch.device:
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device: {name!r} requested but no CUDA device is available; use --device cpu")
+    return device
+
+
+def build_model(config: TrainConfig, env: gym.vector.VectorEnv, device: torch.device) -> ActorCritic:
+    return ActorCritic(env.single_observation_space, env.single_action_space, config.model).to(device)
+
+
+def make_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.Optimizer:
+    a = config.algo
+    if a.optimizer == "rmsprop":
+        return torch.optim.RMSprop(model.parameters(), lr=a.lr, alpha=a.rms_alpha, eps=a.eps)
+    return torch.optim.Adam(model.parameters(), lr=a.lr, eps=a.eps)
+
+
+class Trainer:
+    """One run of ``config`` writing into ``run_dir``; pass a loaded checkpoint as ``resume`` to continue."""
+
+    def __init__(self, config: TrainConfig, run_dir: Path, resume: dict[str, Any] | None = None,
+                 progress: bool = True):
+        self.config, self.run_dir = config, Path(run_dir)
+        if config.torch_threads:
+            torch.set_num_threads(config.torch_threads)
+        self.device = resolve_device(config.device)
+        torch.manual_seed(config.seed)
+        a = config.algo
+        self.env = make_vec_env(config.env.name, config.env.options, a.num_envs, config.seed)
+        self.model = build_model(config, self.env, self.device)
+        self.optimizer = make_optimizer(self.model, config)
+        self.generator = torch.Generator(device=self.device).manual_seed(config.seed)
+        self.stats = EpisodeStats(a.num_envs)
+        self.window: deque[Rollout] = deque(maxlen=a.window_rollouts if a.name == "a2c" else 1)
+        self.step, self.updates, self.pending_noise = 0, 0, None
+        obs, _ = self.env.reset(seed=config.seed)
+        self.obs = self._tensor(obs)
+        self.episode_start = torch.ones(a.num_envs, dtype=torch.bool, device=self.device)
+        self.prev_done = torch.zeros(a.num_envs, dtype=torch.bool, device=self.device)
+        self.state = self.model.initial_state(a.num_envs)
+        kept = None
+        if resume is not None:
+            kept = self._restore(resume)
+        self.logger = RunLogger(self.run_dir, config.total_steps, self.step, kept, progress)
+        self._stop = False
+
+    # ----- collection -----
+    @torch.no_grad()
+    def collect(self) -> Rollout:
+        """Run ``num_steps`` steps of every env with the current policy."""
+        builder = RolloutBuilder(self.state, self.prev_done)
+        for _ in range(self.config.algo.num_steps):
+            noise = self._take_noise()
+            out = self.model.step(self.state, self.obs, self.episode_start, noise)
+            action = self.model.sample(out.dist, False, self.generator)
+            obs, reward, terminated, truncated, info = self.env.step(self._env_action(action))
+            self.stats.add(info)
+            builder.add(noise, obs=self.obs, actions=action, episode_starts=self.episode_start,
+                        rewards=self._tensor(reward, self.model.log_std_ref.dtype),
+                        terminated=self._tensor(terminated), truncated=self._tensor(truncated),
+                        values=out.value, log_probs=self.model.log_prob(out.dist, action), ess=out.ess)
+            self.state = self.model.with_action(out.state, action)
+            # NEXT_STEP autoreset: the step after a done returns the reset obs, so the one after that starts
+            self.episode_start, self.prev_done = self.prev_done, self._tensor(terminated | truncated)
+            self.obs = self._tensor(obs)
+        return builder.build(self._bootstrap_value())
+
+    def _take_noise(self) -> StepNoise | None:
+        noise = self.pending_noise if self.pending_noise is not None else self.model.draw_noise(
+            self.config.algo.num_envs, self.generator)
+        self.pending_noise = None
+        return noise
+
+    def _bootstrap_value(self) -> torch.Tensor:
+        """V(b_T) from a look-ahead step whose noise is kept for the next rollout's first step."""
+        self.pending_noise = self.model.draw_noise(self.config.algo.num_envs, self.generator)
+        return self.model.step(self.state, self.obs, self.episode_start, self.pending_noise).value
+
+    # ----- update -----
+    def update(self, rollout: Rollout) -> dict[str, float]:
+        a = self.config.algo
+        self.window.append(rollout)
+        if a.name == "ppo":
+            terms = ppo_update(self.model, self.optimizer, rollout, a, self.generator)
+        else:
+            loss, terms = a2c_loss(self.model, list(self.window), a)
+            terms["grad_norm"] = apply_gradients(self.model, self.optimizer, loss, a.max_grad_norm)
+        self.updates += 1
+        terms["ess"] = float(rollout.ess.mean())
+        return terms
+
+    # ----- loop -----
+    def train(self) -> dict[str, Any]:
+        """Train to ``total_steps`` (or until SIGINT/SIGTERM); returns the summary written to summary.json."""
+        cfg = self.config
+        per_update = cfg.algo.num_envs * cfg.algo.num_steps
+        handlers = self._install_signal_handlers()
+        acc: dict[str, list[float]] = {}
+        last_log_step, last_log_time = self.step, time.perf_counter()
+        last_ckpt, start = self.step, time.perf_counter()
+        status = "finished"
+        try:
+            while self.step < cfg.total_steps:
+                terms = self.update(self.collect())
+                self.step += per_update
+                self.logger.advance(per_update)
+                for k, v in terms.items():
+                    acc.setdefault(k, []).append(v)
+                if self.step - last_log_step >= cfg.log_interval or self.step >= cfg.total_steps:
+                    now = time.perf_counter()
+                    self._log(acc, (self.step - last_log_step) / max(now - last_log_time, 1e-9), now - start)
+                    acc, last_log_step, last_log_time = {}, self.step, now
+                if self.step - last_ckpt >= cfg.checkpoint_interval:
+                    self.save()
+                    last_ckpt = self.step
+                if self._stop:
+                    status = "interrupted"
+                    break
+        finally:
+            self._restore_signal_handlers(handlers)
+        if acc:
+            now = time.perf_counter()
+            self._log(acc, (self.step - last_log_step) / max(now - last_log_time, 1e-9), now - start)
+        self.save()
+        self.logger.close()
+        return self._summary(status, time.perf_counter() - start)
+
+    def _log(self, acc: dict[str, list[float]], fps: float, elapsed: float) -> None:
+        metrics = {"step": self.step, "updates": self.updates, "fps": fps, "time": elapsed,
+                   "episode_return": self.stats.mean_recent(), "score": self.stats.score(),
+                   "episodes": self.stats.episodes}
+        metrics.update({k: float(np.mean(v)) for k, v in acc.items()})
+        self.logger.log(metrics)
+
+    def _summary(self, status: str, elapsed: float) -> dict[str, Any]:
+        return {"status": status, "step": self.step, "updates": self.updates, "wall_time_s": elapsed,
+                "episode_return": self.stats.mean_recent(), "score": self.stats.score(),
+                "episodes": self.stats.episodes}
+
+    # ----- signals -----
+    def _install_signal_handlers(self):
+        def request_stop(signum, frame):
+            self._stop = True
+
+        try:
+            return {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        except ValueError:  # not the main thread (e.g. a Ray worker thread): no handlers
+            return {}
+
+    @staticmethod
+    def _restore_signal_handlers(handlers) -> None:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+    # ----- checkpoints -----
+    def checkpoint_payload(self) -> dict[str, Any]:
+        return {
+            "config": json.dumps(self.config.to_dict()),
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step, "updates": self.updates,
+            "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
+            "env_state": env_state(self.env),
+            "obs": self.obs, "episode_start": self.episode_start, "prev_done": self.prev_done,
+            "policy_state": state_to_tensors(self.state),
+            "pending_noise": None if self.pending_noise is None else list(self.pending_noise),
+            "window": [r.to_tensors() for r in self.window],
+            "stats": self.stats.state_dict(),
+            "metrics_lines": self.logger.lines if hasattr(self, "logger") else 0,
+        }
+
+    def save(self) -> Path:
+        path = self.run_dir / "checkpoints" / "last.pt"
+        save_checkpoint(path, self.checkpoint_payload())
+        return path
+
+    def _restore(self, data: dict[str, Any]) -> int:
+        self.model.load_state_dict(data["model"])
+        self.optimizer.load_state_dict(data["optimizer"])
+        self.step, self.updates = int(data["step"]), int(data["updates"])
+        self.generator.set_state(data["generator"])
+        torch.set_rng_state(data["torch_rng"])
+        template = self.model.initial_state(self.config.algo.num_envs)
+        self.stats.load_state_dict(data["stats"])
+        if data["env_state"] is not None:
+            load_env_state(self.env, data["env_state"])
+            self.obs, self.episode_start, self.prev_done = (data[k].to(self.device) for k in
+                                                            ("obs", "episode_start", "prev_done"))
+            self.state = tensors_to_state(template, {k: v.to(self.device) for k, v in data["policy_state"].items()})
+            noise = data["pending_noise"]
+            self.pending_noise = None if noise is None else StepNoise(*(n.to(self.device) for n in noise))
+            self.window.extend(Rollout.from_tensors(r, template) for r in data["window"])
+        # else: the env cannot be restored; it was reset, so episodes restart with fresh beliefs
+        return int(data["metrics_lines"])
+
+    # ----- helpers -----
+    def _tensor(self, x, dtype: torch.dtype | None = None) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x), device=self.device, dtype=dtype)
+
+    def _env_action(self, action: torch.Tensor) -> np.ndarray:
+        out = action.cpu().numpy()
+        return out if self.model.discrete else out.astype(np.float32)
+
