@@ -61,8 +61,9 @@ class AlgoConfig:
     entropy_coef: float = 0.01
     """lambda_H, weight of the entropy bonus."""
     bptt_steps: int = 5
-    """Truncated BPTT window in env steps (a multiple of num_steps; A2C only): each update re-runs the last
-    bptt_steps steps from the belief stored at the window start, with the stored noise."""
+    """A2C truncated-BPTT window in env steps (a multiple of num_steps): each update re-runs the last
+    bptt_steps steps from the belief stored at the window start, with the stored noise. PPO always
+    backpropagates through its whole rollout."""
     gae_lambda: float = 0.95
     """PPO: GAE lambda."""
     clip_range: float = 0.2
@@ -83,7 +84,7 @@ class AlgoConfig:
             _check(0.0 <= getattr(self, name) <= 1.0, f"algo.{name}: expected in [0, 1], got {getattr(self, name)}")
         for name in ("lr", "eps", "max_grad_norm", "clip_range"):
             _check(getattr(self, name) > 0, f"algo.{name}: expected > 0, got {getattr(self, name)}")
-        _check(self.bptt_steps % self.num_steps == 0,
+        _check(self.name != "a2c" or self.bptt_steps % self.num_steps == 0,
                f"algo.bptt_steps: expected a multiple of num_steps={self.num_steps}, got {self.bptt_steps}")
         _check(self.num_envs % self.num_minibatches == 0 or self.name != "ppo",
                f"algo.num_minibatches: must divide num_envs={self.num_envs}, got {self.num_minibatches}")

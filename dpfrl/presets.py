@@ -1,0 +1,80 @@
+"""Named configurations for the paper's experiments (and the small tasks the tests use).
+
+A preset is a full ``TrainConfig``; ``--model`` and ``--algo`` then switch the policy kind and the
+algorithm (``ALGO_DEFAULTS`` gives PPO its usual rollout and optimiser settings), and ``--set`` overrides
+any field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from dpfrl.actor_critic import MODEL_KINDS, ModelConfig
+from dpfrl.config import AlgoConfig, ConfigError, EnvConfig, TrainConfig
+from dpfrl.particle_filter import BeliefConfig
+
+__all__ = ["ALGO_DEFAULTS", "PRESETS", "REFERENCES", "get_preset", "preset_names", "resolve"]
+
+# Mountain Hike reference returns over 4,000 episodes (SPEC section 3)
+MH_REFERENCES = {"random": -361.0, "true-state oracle": -87.5}
+
+
+def _mountain_hike(noise_length: int) -> TrainConfig:
+    belief = BeliefConfig(hidden_size=128, num_particles=30, alpha=0.9)
+    return TrainConfig(
+        env=EnvConfig("mountain-hike", {"noise_length": noise_length, "obs_noise_std": 0.1}),
+        model=ModelConfig(hidden_size=128, action_encoding=64, obs_hidden=(64, 64), belief=belief),
+        algo=AlgoConfig(name="a2c", num_envs=16, num_steps=5, lr=1e-4),
+        total_steps=25_000_000, log_interval=20_000, checkpoint_interval=500_000,
+    )
+
+
+def _cue_memory() -> TrainConfig:
+    belief = BeliefConfig(hidden_size=32, num_particles=8, alpha=0.5, num_mgf_features=16)
+    return TrainConfig(
+        env=EnvConfig("cue-memory", {"delay": 4}),
+        model=ModelConfig(hidden_size=32, action_encoding=8, obs_hidden=(32, 32), belief=belief),
+        algo=AlgoConfig(name="a2c", num_envs=16, num_steps=6, bptt_steps=6, lr=1e-3, optimizer="adam",
+                        gamma=0.99),
+        total_steps=60_000, log_interval=4_800, checkpoint_interval=60_000,
+    )
+
+
+PRESETS = {
+    "mountain-hike-l0": lambda: _mountain_hike(0),
+    "mountain-hike-l50": lambda: _mountain_hike(50),
+    "mountain-hike-l100": lambda: _mountain_hike(100),
+    "cue-memory": _cue_memory,
+}
+
+REFERENCES = {name: MH_REFERENCES for name in PRESETS if name.startswith("mountain-hike")}
+
+ALGO_DEFAULTS = {
+    "a2c": {},
+    "ppo": {"num_steps": 64, "lr": 3e-4, "optimizer": "adam", "num_epochs": 4, "num_minibatches": 4},
+}
+
+
+def preset_names() -> list[str]:
+    return sorted(PRESETS)
+
+
+def get_preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; known presets: {', '.join(preset_names())}")
+    return PRESETS[name]()
+
+
+def resolve(preset: str, model: str | None = None, algo: str | None = None) -> TrainConfig:
+    """The preset with the policy kind and algorithm switched (before any --set overrides)."""
+    config = get_preset(preset)
+    if model is not None:
+        if model not in MODEL_KINDS:
+            raise ConfigError(f"unknown model {model!r}; known models: {', '.join(MODEL_KINDS)}")
+        config = dataclasses.replace(config, model=dataclasses.replace(config.model, kind=model))
+    if algo is not None and algo != config.algo.name:
+        if algo not in ALGO_DEFAULTS:
+            raise ConfigError(f"unknown algorithm {algo!r}; known: {', '.join(ALGO_DEFAULTS)}")
+        fields = {**ALGO_DEFAULTS[algo], "name": algo}
+        config = dataclasses.replace(config, algo=dataclasses.replace(config.algo, **fields))
+    return config

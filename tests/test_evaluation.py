@@ -1,0 +1,162 @@
+"""Tests for evaluation (dpfrl.evaluation) and learning-curve plots (dpfrl.plotting)."""
+
+from __future__ import annotations
+
+import math
+
+import imageio.v2 as iio2
+import imageio.v3 as iio3
+import numpy as np
+import pytest
+import torch
+
+from dpfrl.actor_critic import ModelConfig
+from dpfrl.checkpoint import CheckpointError
+from dpfrl.config import AlgoConfig, EnvConfig, TrainConfig
+from dpfrl.envs.factory import make_vec_env
+from dpfrl.evaluation import evaluate, image_frame, load_policy
+from dpfrl.particle_filter import BeliefConfig
+from dpfrl.plotting import plot_learning_curve, read_metrics
+from dpfrl.trainer import Trainer, build_model
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A tiny DPFRL run on Mountain Hike (400 agent steps), trained once for the module."""
+    cfg = TrainConfig(
+        env=EnvConfig(name="mountain-hike"),
+        model=ModelConfig(hidden_size=16, action_encoding=8, obs_hidden=(16, 16),
+                          belief=BeliefConfig(num_particles=4, num_mgf_features=8)),
+        algo=AlgoConfig(num_envs=4), total_steps=400, log_interval=200, checkpoint_interval=200)
+    path = tmp_path_factory.mktemp("eval") / "run"
+    Trainer(cfg, path, progress=False).train()
+    return path
+
+
+@pytest.fixture(scope="module")
+def policy(run_dir):
+    return load_policy(run_dir)
+
+
+def test_load_policy_from_dir_and_file(run_dir, policy):
+    model, config, ckpt = policy
+    assert not model.training
+    assert config.env.name == "mountain-hike" and config.model.belief.num_particles == 4
+    assert ckpt["step"] == 400
+    model2, _, _ = load_policy(run_dir / "checkpoints" / "last.pt")
+    for (k, a), (_, b) in zip(model.state_dict().items(), model2.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+    with pytest.raises(CheckpointError):
+        load_policy(run_dir / "missing")
+
+
+def test_evaluate_returns_exactly_n_episodes(policy):
+    model, config, _ = policy
+    result = evaluate(model, config, episodes=6, num_envs=4)
+    assert result["episodes"] == 6 and len(result["returns"]) == 6
+    assert math.isfinite(result["mean"]) and math.isfinite(result["std"])
+    assert result["min"] <= result["mean"] <= result["max"]
+    assert result["deterministic"] is True and result["seed"] == 12345
+    assert 1.0 <= result["mean_ess"] <= 4.0 + 1e-6
+
+
+def test_evaluate_is_reproducible_and_seed_dependent(policy):
+    model, config, _ = policy
+    a = evaluate(model, config, episodes=4, deterministic=False, seed=7)
+    b = evaluate(model, config, episodes=4, deterministic=False, seed=7)
+    assert a == b
+    c = evaluate(model, config, episodes=4, deterministic=False, seed=8)
+    assert c["returns"] != a["returns"]
+    d = evaluate(model, config, episodes=4, deterministic=True, seed=7)
+    assert d["returns"] != a["returns"]
+
+
+def test_video_gif_and_mp4(policy, tmp_path):
+    model, config, _ = policy
+    gif, mp4 = tmp_path / "hike.gif", tmp_path / "sub" / "hike.mp4"
+    result = evaluate(model, config, episodes=2, video_path=gif)
+    assert result["episodes"] == 2
+    frames = iio3.imread(gif, index=None)
+    assert frames.shape[0] == 76  # the reset frame and the 75 steps of env 0's first episode
+    assert frames.shape[1:3] == (256, 256)
+    evaluate(model, config, episodes=1, video_path=mp4)
+    assert mp4.stat().st_size > 0
+    reader = iio2.get_reader(mp4, format="FFMPEG")
+    try:
+        assert tuple(reader.get_meta_data()["size"]) == (256, 256)
+    finally:
+        reader.close()
+
+
+def test_existing_video_is_refused(policy, tmp_path):
+    model, config, _ = policy
+    path = tmp_path / "taken.gif"
+    path.write_bytes(b"keep me")
+    with pytest.raises(FileExistsError, match="refusing to overwrite"):
+        evaluate(model, config, episodes=1, video_path=path)
+    assert path.read_bytes() == b"keep me"
+    with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
+        evaluate(model, config, episodes=1, video_path=tmp_path / "video.avi")
+
+
+def _gru_cue_model(delay: int = 2):
+    cfg = TrainConfig(env=EnvConfig(name="cue-memory", options={"delay": delay}),
+                      model=ModelConfig(kind="gru", hidden_size=16, action_encoding=8, obs_hidden=(16,)))
+    env = make_vec_env(cfg.env.name, cfg.env.options, 1, 0)
+    model = build_model(cfg, env, torch.device("cpu")).eval()
+    env.close()
+    return model, cfg
+
+
+def test_evaluate_gru_on_cue_memory():
+    torch.manual_seed(0)
+    model, cfg = _gru_cue_model()
+    result = evaluate(model, cfg, episodes=10, num_envs=3)
+    assert result["episodes"] == 10
+    assert set(result["returns"]) <= {-1.0, 1.0}
+    assert result["mean_ess"] == 1.0
+    sampled = [evaluate(model, cfg, episodes=10, num_envs=3, deterministic=False, seed=s)["returns"] for s in (1, 1)]
+    assert sampled[0] == sampled[1]
+    with pytest.raises(ValueError, match="no frames"):
+        evaluate(model, cfg, episodes=1, video_path="never-written.gif")
+
+
+def test_episode_start_follows_next_step_autoreset():
+    """episode_start is set exactly on the observations that show a cue, i.e. the first of each episode."""
+    torch.manual_seed(0)
+    model, cfg = _gru_cue_model(delay=1)
+    seen, step = [], model.step
+
+    def recording_step(state, obs, episode_start, noise=None):
+        seen.append((obs.clone(), episode_start.clone()))
+        return step(state, obs, episode_start, noise)
+
+    model.step = recording_step
+    evaluate(model, cfg, episodes=8, num_envs=2)
+    assert len(seen) >= 12
+    for obs, start in seen:
+        shows_cue = obs[:, :2].sum(-1) == 1  # cue channels of the two-cue task
+        assert torch.equal(start, shows_cue)
+
+
+def test_image_frame_side_by_side():
+    view = np.full((1, 84, 84), 200, np.uint8)
+    assert image_frame(view).shape == (252, 252, 3)
+    frame = image_frame(view, np.zeros((84, 84), np.uint8))
+    assert frame.shape == (252, 504, 3) and frame.dtype == np.uint8
+    assert frame[0, 0].tolist() == [0, 0, 0] and frame[0, -1].tolist() == [200, 200, 200]
+
+
+def test_plot_learning_curve(run_dir, tmp_path):
+    metrics = read_metrics(run_dir)
+    assert [m["step"] for m in metrics] == [200, 400]
+    assert any(m["episode_return"] is not None for m in metrics)
+    out = plot_learning_curve([run_dir, metrics], tmp_path / "curve.png", labels=["dpfrl", "again"],
+                              references={"random": -361, "true-state oracle": -87.5}, title="Mountain Hike")
+    assert out.read_bytes()[:8] == PNG_MAGIC
+    svg = plot_learning_curve(run_dir, tmp_path / "curve.svg")
+    assert svg.read_text().lstrip().startswith("<?xml") and (tmp_path / "curve.png").exists()
+    with pytest.raises(ValueError, match="labels"):
+        plot_learning_curve(run_dir, tmp_path / "x.png", labels=["a", "b"])
