@@ -41,6 +41,9 @@ class ModelConfig:
     """Hidden layer of the actor and critic heads; 0 means the hidden size H."""
     log_std_init: float = 0.0
     """Initial log-std of the Gaussian policy (continuous actions), state independent as in the code."""
+    action_scaling: bool = False
+    """Continuous actions: the Gaussian lives in [-1, 1] units mapped affinely onto the Box bounds before the
+    env sees it (an option beyond the paper, whose policy acts in raw units; see docs)."""
     belief: BeliefConfig = field(default_factory=BeliefConfig)
     """The particle-filter belief (DPFRL only); its hidden_size is taken from ``hidden_size``."""
 
@@ -88,6 +91,12 @@ class ActorCritic(nn.Module):
         self.critic = _head(self.core.feature_size, hidden, 1, gain=1.0)
         if not self.discrete:
             self.log_std = nn.Parameter(torch.full((out,), float(config.log_std_init)))
+        self._scale = self._center = None
+        if config.action_scaling and not self.discrete:
+            low, high = np.asarray(action_space.low, np.float64), np.asarray(action_space.high, np.float64)
+            if not (np.isfinite(low).all() and np.isfinite(high).all()):
+                raise ValueError("model.action_scaling: needs a Box action space with finite bounds")
+            self._scale, self._center = (high - low) / 2.0, (high + low) / 2.0
 
     # ----- state -----
     def initial_state(self, num_envs: int) -> PolicyState:
@@ -123,6 +132,15 @@ class ActorCritic(nn.Module):
             return torch.multinomial(dist.probs, 1, generator=generator).squeeze(-1)
         eps = torch.randn(dist.mean.shape, generator=generator, device=dist.mean.device, dtype=dist.mean.dtype)
         return dist.mean + dist.stddev * eps
+
+    def env_action(self, action: torch.Tensor) -> np.ndarray:
+        """The action as the env takes it (numpy; continuous actions mapped from [-1, 1] if scaling)."""
+        out = action.cpu().numpy()
+        if self.discrete:
+            return out
+        if self._scale is not None:
+            out = out * self._scale + self._center
+        return out.astype(np.float32)
 
     def log_prob(self, dist, action: torch.Tensor) -> torch.Tensor:
         return dist.log_prob(action) if self.discrete else dist.log_prob(action).sum(-1)

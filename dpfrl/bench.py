@@ -77,7 +77,6 @@ def bench_model(preset: str, kind: str, seconds: float, overrides: list[str]) ->
         env_sps = _env_only(trainer, seconds)
         policy_sps = _policy_only(trainer, seconds)
         train_sps = _end_to_end(trainer, seconds)
-        trainer.logger.close()
     return {
         "env_only_sps": env_sps,
         "policy_only_sps": policy_sps,

@@ -109,17 +109,16 @@ def cmd_train(args) -> int:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
     run_dir = args.run_dir or Path("runs") / f"{args.preset}-{config.model.kind}-{config.algo.name}-s{config.seed}"
-    _prepare_run_dir(run_dir, args.overwrite)
-    return _run(config, run_dir, None, not args.no_progress, args.preset)
+    _check_run_dir(run_dir, args.overwrite)
+    return _run(config, run_dir, None, not args.no_progress, args.preset, overwrite=args.overwrite)
 
 
-def _prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not overwrite:
-            raise FileExistsError(
-                f"run directory {run_dir} exists; pass --overwrite to replace it or --resume {run_dir} to continue it")
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+def _check_run_dir(run_dir: Path, overwrite: bool) -> None:
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FileExistsError(f"run directory {run_dir} is a file; choose another --run-dir")
+    if run_dir.exists() and any(run_dir.iterdir()) and not overwrite:
+        raise FileExistsError(
+            f"run directory {run_dir} exists; pass --overwrite to replace it or --resume {run_dir} to continue it")
 
 
 def _resume(args) -> int:
@@ -139,10 +138,14 @@ def _resume(args) -> int:
     return _run(config, args.resume, data, not args.no_progress, None)
 
 
-def _run(config: TrainConfig, run_dir: Path, resume: dict[str, Any] | None, progress: bool, preset: str | None) -> int:
+def _run(config: TrainConfig, run_dir: Path, resume: dict[str, Any] | None, progress: bool, preset: str | None,
+         overwrite: bool = False) -> int:
     from dpfrl.trainer import Trainer
 
-    trainer = Trainer(config, run_dir, resume=resume, progress=progress)
+    trainer = Trainer(config, run_dir, resume=resume, progress=progress)  # validates everything first
+    if overwrite and resume is None and run_dir.exists():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
     (Path(run_dir) / "config.json").write_text(json.dumps({"preset": preset, **config.to_dict()}, indent=2) + "\n")
     try:
         summary = trainer.train()
@@ -221,8 +224,7 @@ def cmd_demo(args) -> int:
     ns = argparse.Namespace(preset=DEMO["preset"], model="dpfrl", algo=DEMO["algo"], total_steps=None, seed=0,
                             device=None, overrides=overrides)
     config = resolve_train_config(ns)
-    _prepare_run_dir(args.run_dir, True)
-    code = _run(config, args.run_dir, None, True, DEMO["preset"])
+    code = _run(config, args.run_dir, None, True, DEMO["preset"], overwrite=True)
     summary = json.loads((args.run_dir / "summary.json").read_text())
     ev = summary.get("eval", {})
     print(f"DPFRL on Mountain Hike (l=0) after {summary['step']} steps: evaluation return "

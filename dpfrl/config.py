@@ -60,6 +60,8 @@ class AlgoConfig:
     """lambda_V, weight of the value loss."""
     entropy_coef: float = 0.01
     """lambda_H, weight of the entropy bonus."""
+    reward_scale: float = 1.0
+    """Multiplies training rewards before returns (1 = paper). Scores always use the env's own returns."""
     bptt_steps: int = 5
     """A2C truncated-BPTT window in env steps (a multiple of num_steps): each update re-runs the last
     bptt_steps steps from the belief stored at the window start, with the stored noise. PPO always
@@ -82,7 +84,7 @@ class AlgoConfig:
             _check(getattr(self, name) >= 1, f"algo.{name}: expected >= 1, got {getattr(self, name)}")
         for name in ("gamma", "gae_lambda"):
             _check(0.0 <= getattr(self, name) <= 1.0, f"algo.{name}: expected in [0, 1], got {getattr(self, name)}")
-        for name in ("lr", "eps", "max_grad_norm", "clip_range"):
+        for name in ("lr", "eps", "max_grad_norm", "clip_range", "reward_scale"):
             _check(getattr(self, name) > 0, f"algo.{name}: expected > 0, got {getattr(self, name)}")
         _check(self.name != "a2c" or self.bptt_steps % self.num_steps == 0,
                f"algo.bptt_steps: expected a multiple of num_steps={self.num_steps}, got {self.bptt_steps}")

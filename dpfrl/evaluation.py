@@ -88,8 +88,7 @@ def evaluate(model: ActorCritic, config: TrainConfig, episodes: int, seed: int =
             action = model.sample(out.dist, deterministic, generator)
             ess.append(float(out.ess.float().mean()))
             state = model.with_action(out.state, action)
-            act = action.cpu().numpy()
-            obs, _, terminated, truncated, info = env.step(act if model.discrete else act.astype(np.float32))
+            obs, _, terminated, truncated, info = env.step(model.env_action(action))
             done_eps = np.asarray(info["episode_done"], dtype=bool)
             returns.extend(np.asarray(info["episode_return"], np.float64)[done_eps].tolist())
             if recorder is not None and not recorder.finished:

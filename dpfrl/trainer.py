@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from dpfrl.a2c import a2c_loss, apply_gradients
-from dpfrl.actor_critic import ActorCritic, PolicyState
+from dpfrl.actor_critic import ActorCritic
 from dpfrl.checkpoint import save_checkpoint
 from dpfrl.config import TrainConfig
 from dpfrl.cores import state_to_tensors, tensors_to_state
@@ -76,10 +76,9 @@ class Trainer:
         self.episode_start = torch.ones(a.num_envs, dtype=torch.bool, device=self.device)
         self.prev_done = torch.zeros(a.num_envs, dtype=torch.bool, device=self.device)
         self.state = self.model.initial_state(a.num_envs)
-        kept = None
-        if resume is not None:
-            kept = self._restore(resume)
-        self.logger = RunLogger(self.run_dir, config.total_steps, self.step, kept, progress)
+        self._kept_lines = self._restore(resume) if resume is not None else None
+        self._progress = progress
+        self.logger: RunLogger | None = None  # opened by train(): nothing is written before it
         self._stop = False
 
     # ----- collection -----
@@ -91,10 +90,10 @@ class Trainer:
             noise = self._take_noise()
             out = self.model.step(self.state, self.obs, self.episode_start, noise)
             action = self.model.sample(out.dist, False, self.generator)
-            obs, reward, terminated, truncated, info = self.env.step(self._env_action(action))
+            obs, reward, terminated, truncated, info = self.env.step(self.model.env_action(action))
             self.stats.add(info)
             builder.add(noise, obs=self.obs, actions=action, episode_starts=self.episode_start,
-                        rewards=self._tensor(reward, self.model.log_std_ref.dtype),
+                        rewards=self._tensor(reward * self.config.algo.reward_scale, self.model.log_std_ref.dtype),
                         terminated=self._tensor(terminated), truncated=self._tensor(truncated),
                         values=out.value, log_probs=self.model.log_prob(out.dist, action), ess=out.ess)
             self.state = self.model.with_action(out.state, action)
@@ -132,6 +131,8 @@ class Trainer:
         """Train to ``total_steps`` (or until SIGINT/SIGTERM); returns the summary written to summary.json."""
         cfg = self.config
         per_update = cfg.algo.num_envs * cfg.algo.num_steps
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.logger = RunLogger(self.run_dir, cfg.total_steps, self.step, self._kept_lines, self._progress)
         handlers = self._install_signal_handlers()
         acc: dict[str, list[float]] = {}
         last_log_step, last_log_time = self.step, time.perf_counter()
@@ -204,7 +205,7 @@ class Trainer:
             "pending_noise": None if self.pending_noise is None else list(self.pending_noise),
             "window": [r.to_tensors() for r in self.window],
             "stats": self.stats.state_dict(),
-            "metrics_lines": self.logger.lines if hasattr(self, "logger") else 0,
+            "metrics_lines": self.logger.lines if self.logger is not None else 0,
         }
 
     def save(self) -> Path:
@@ -234,8 +235,4 @@ class Trainer:
     # ----- helpers -----
     def _tensor(self, x, dtype: torch.dtype | None = None) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x), device=self.device, dtype=dtype)
-
-    def _env_action(self, action: torch.Tensor) -> np.ndarray:
-        out = action.cpu().numpy()
-        return out if self.model.discrete else out.astype(np.float32)
 

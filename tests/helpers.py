@@ -1,0 +1,19 @@
+"""Small configs shared by the tests."""
+
+from dpfrl.actor_critic import ModelConfig
+from dpfrl.config import AlgoConfig, EnvConfig, TrainConfig
+from dpfrl.particle_filter import BeliefConfig
+
+
+def tiny_config(kind: str = "dpfrl", algo: str = "a2c", env: str = "mountain-hike", **overrides) -> TrainConfig:
+    options = {"noise_length": 3} if env == "mountain-hike" else {"delay": 2}
+    belief = BeliefConfig(hidden_size=16, num_particles=4, num_mgf_features=8, alpha=0.9)
+    algo_cfg = AlgoConfig(name=algo, num_envs=4, num_steps=5 if algo == "a2c" else 8,
+                          bptt_steps=overrides.pop("bptt_steps", 5), num_minibatches=2, num_epochs=2)
+    fields = dict(
+        env=EnvConfig(env, options),
+        model=ModelConfig(kind=kind, hidden_size=16, action_encoding=8, obs_hidden=(16, 16), belief=belief),
+        algo=algo_cfg, total_steps=400, log_interval=80, checkpoint_interval=200, torch_threads=1,
+    )
+    fields.update(overrides)
+    return TrainConfig(**fields)

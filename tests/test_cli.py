@@ -1,0 +1,105 @@
+"""The command line: bad input is one line on stderr, exit code 2, nothing written."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from dpfrl.cli import main
+
+TINY = ["--set", "model.hidden_size=8", "--set", "model.belief.num_particles=2", "--set", "model.belief.num_mgf_features=4",
+        "--set", "model.action_encoding=4", "--set", "model.obs_hidden=[8]", "--set", "algo.num_envs=2",
+        "--set", "log_interval=20", "--set", "checkpoint_interval=20", "--no-progress"]
+
+
+def run_cli(*args):
+    return main([str(a) for a in args])
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--preset", "nope"], "unknown preset"),
+        (["--preset", "mountain-hike-l0", "--model", "lstm"], "unknown model"),
+        (["--preset", "mountain-hike-l0", "--algo", "dqn"], "unknown algorithm"),
+        (["--preset", "mountain-hike-l0", "--set", "algo.bogus=1"], "unknown config key"),
+        (["--preset", "mountain-hike-l0", "--set", "algo.lr=-1"], "algo.lr"),
+        (["--preset", "mountain-hike-l0", "--set", "algo.num_envs=abc"], "algo.num_envs"),
+        (["--preset", "mountain-hike-l0", "--set", "model.belief.alpha=1.5"], "alpha"),
+        (["--preset", "mountain-hike-l0", "--set", "env.options.bogus=1", "--total-steps", "20"], "unknown option"),
+        (["--preset", "mountain-hike-l0", "--total-steps", "0"], "total_steps"),
+        (["--preset", "mountain-hike-l0", "--set", "lr"], "KEY=VALUE"),
+    ],
+)
+def test_bad_train_input_exits_2_and_writes_nothing(tmp_path, capsys, args, needle):
+    run_dir = tmp_path / "run"
+    assert run_cli("train", *args, "--run-dir", run_dir) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1
+    assert not run_dir.exists()
+
+
+def test_train_eval_resume_and_refusals(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert run_cli("train", "--preset", "mountain-hike-l0", "--total-steps", 40, "--run-dir", run_dir, *TINY) == 0
+    for name in ("config.json", "metrics.jsonl", "summary.json", "learning_curve.png", "checkpoints/last.pt"):
+        assert (run_dir / name).exists(), name
+    assert list((run_dir / "tb").iterdir())
+    before = (run_dir / "metrics.jsonl").read_text()
+    # an existing run directory is refused
+    assert run_cli("train", "--preset", "mountain-hike-l0", "--total-steps", 40, "--run-dir", run_dir, *TINY) == 2
+    assert "exists" in capsys.readouterr().err
+    assert (run_dir / "metrics.jsonl").read_text() == before
+    # resume with different model flags is refused; with no flags it continues
+    assert run_cli("train", "--resume", run_dir, "--model", "gru", "--preset", "mountain-hike-l0", *TINY) == 2
+    assert "differs" in capsys.readouterr().err
+    assert run_cli("train", "--resume", run_dir, "--total-steps", 80, "--no-progress") == 0
+    assert json.loads((run_dir / "summary.json").read_text())["step"] == 80
+    # eval writes JSON, refuses to overwrite it
+    out = tmp_path / "eval.json"
+    assert run_cli("eval", run_dir, "--episodes", 3, "--json", out) == 0
+    assert json.loads(out.read_text())["episodes"] == 3
+    assert run_cli("eval", run_dir, "--episodes", 3, "--json", out) == 2
+
+
+def test_bad_checkpoints_exit_2(tmp_path, capsys):
+    missing = tmp_path / "missing"
+    assert run_cli("eval", missing, "--episodes", 1) == 2
+    truncated = tmp_path / "trunc.pt"
+    truncated.write_bytes(b"PK\x03\x04garbage")
+    assert run_cli("eval", truncated, "--episodes", 1) == 2
+    foreign = tmp_path / "foreign.pt"
+    import torch
+
+    torch.save({"weights": torch.zeros(2)}, foreign)
+    assert run_cli("eval", foreign, "--episodes", 1) == 2
+    assert run_cli("train", "--resume", tmp_path) == 2
+    errs = capsys.readouterr().err.strip().splitlines()
+    assert len(errs) == 4 and all("error" in e for e in errs)
+
+
+def test_sigint_writes_checkpoint_and_exits_cleanly(tmp_path):
+    import signal
+    import time
+
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "dpfrl.cli", "train", "--preset", "mountain-hike-l0", "--total-steps", "10000000",
+           "--run-dir", str(run_dir), *TINY]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (run_dir / "metrics.jsonl").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "interrupted" in out and "--resume" in out
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert (run_dir / "checkpoints/last.pt").exists()
+
+
+def test_help_for_every_command():
+    for command in ("train", "eval", "bench", "demo", "presets"):
+        result = subprocess.run([sys.executable, "-m", "dpfrl.cli", command, "--help"], capture_output=True, text=True)
+        assert result.returncode == 0 and "usage" in result.stdout

@@ -1,0 +1,112 @@
+"""Training runs a user can trust: determinism, bitwise resume, exact recomputation, masking."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dpfrl.a2c import NonFiniteError, apply_gradients
+from dpfrl.checkpoint import load_checkpoint
+from dpfrl.config import TrainConfig, config_from_dict
+from dpfrl.evaluation import load_policy
+from dpfrl.trainer import Trainer
+from tests.helpers import tiny_config
+
+VOLATILE = ("fps", "time")
+
+
+def metrics(run_dir):
+    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in m.items() if k not in VOLATILE} for m in lines]
+
+
+def train(config, run_dir, resume=None):
+    trainer = Trainer(config, run_dir, resume=resume, progress=False)
+    return trainer, trainer.train()
+
+
+@pytest.mark.parametrize("kind,algo", [("dpfrl", "a2c"), ("gru", "a2c"), ("dpfrl", "ppo")])
+def test_same_seed_gives_identical_metrics(tmp_path, kind, algo):
+    config = tiny_config(kind, algo)
+    train(config, tmp_path / "a")
+    train(config, tmp_path / "b")
+    assert metrics(tmp_path / "a") == metrics(tmp_path / "b")
+    assert len(metrics(tmp_path / "a")) == 5
+
+
+@pytest.mark.parametrize("kind,algo,bptt,split", [("dpfrl", "a2c", 10, 400), ("gru", "a2c", 5, 400),
+                                                  ("dpfrl", "ppo", 5, 384)])
+def test_stopped_and_resumed_run_equals_uninterrupted(tmp_path, kind, algo, bptt, split):
+    """Stop at a log boundary, resume from the checkpoint: metrics and weights equal a straight run."""
+    train(tiny_config(kind, algo, bptt_steps=bptt, total_steps=2 * split), tmp_path / "full")
+    train(tiny_config(kind, algo, bptt_steps=bptt, total_steps=split), tmp_path / "split")
+    data = load_checkpoint(tmp_path / "split")
+    saved = config_from_dict(TrainConfig, json.loads(data["config"]))
+    assert saved.total_steps == split
+    train(dataclasses.replace(saved, total_steps=2 * split), tmp_path / "split", resume=data)
+    assert metrics(tmp_path / "split") == metrics(tmp_path / "full")
+    a = torch.load(tmp_path / "full/checkpoints/last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "split/checkpoints/last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_checkpoint_loads_weights_only_and_round_trip_gives_identical_actions(tmp_path):
+    trainer, _ = train(tiny_config(), tmp_path / "run")
+    data = torch.load(tmp_path / "run/checkpoints/last.pt", weights_only=True)
+    assert {"model", "optimizer", "generator", "env_state", "policy_state", "step"} <= set(data)
+    model, _, _ = load_policy(tmp_path / "run")
+    obs = np.random.default_rng(0).normal(size=(4, 5)).astype(np.float32)
+    starts = np.ones(4, bool)
+    acts = []
+    for m in (trainer.model, model):
+        g = torch.Generator().manual_seed(7)
+        a1, s = m.act(obs, None, starts, generator=g)
+        a2, _ = m.act(obs, s, np.zeros(4, bool), generator=g)
+        acts.append(np.concatenate([a1, a2]))
+    np.testing.assert_array_equal(acts[0], acts[1])
+
+
+@pytest.mark.parametrize("kind", ["dpfrl", "gru"])
+def test_recomputation_reproduces_acting_policy_exactly(tmp_path, kind):
+    trainer = Trainer(tiny_config(kind, "ppo"), tmp_path, progress=False)
+    rollout = trainer.collect()
+    out = trainer.model.evaluate_sequence(rollout.start_state, rollout.obs, rollout.actions,
+                                          rollout.episode_starts, rollout.noise)
+    torch.testing.assert_close(out["log_prob"], rollout.log_probs, rtol=0, atol=1e-6)
+    torch.testing.assert_close(out["value"], rollout.values[:-1], rtol=0, atol=1e-6)
+
+
+def test_episode_starts_and_autoreset_masking_on_cue_memory(tmp_path):
+    """Episode starts fall exactly on cue observations; the step before them (autoreset) is masked."""
+    from dpfrl.returns import valid_mask
+
+    trainer = Trainer(tiny_config("ff", "ppo", env="cue-memory"), tmp_path, progress=False)
+    for _ in range(3):
+        r = trainer.collect()
+        shows_cue = r.obs[..., :2].sum(-1) > 0
+        assert torch.equal(r.episode_starts[1:], shows_cue[1:])
+        mask = valid_mask(r.prev_done, r.terminated, r.truncated)
+        # step t is an autoreset step iff step t+1 starts an episode
+        assert torch.equal(mask[:-1] == 0, r.episode_starts[1:])
+        assert torch.all(r.rewards[mask == 0] == 0)
+
+
+def test_non_finite_loss_stops_before_the_step():
+    model = torch.nn.Linear(2, 1)
+    opt = torch.optim.SGD(model.parameters(), lr=1.0)
+    before = [p.clone() for p in model.parameters()]
+    with pytest.raises(NonFiniteError, match="non-finite loss"):
+        apply_gradients(model, opt, model(torch.tensor([[float("nan"), 0.0]])).sum(), 0.5)
+    model.weight.register_hook(lambda grad: grad * float("inf"))
+    with pytest.raises(NonFiniteError, match="gradient"):
+        apply_gradients(model, opt, model(torch.tensor([[1.0, 2.0]])).sum(), 0.5)
+    assert all(torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
+
+
+def test_training_on_cuda_when_available(tmp_path):
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    _, summary = train(tiny_config(device="cuda"), tmp_path / "run")
+    assert summary["step"] == 400
