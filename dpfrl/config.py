@@ -32,6 +32,12 @@ class EnvConfig:
     """Env family: 'mountain-hike', 'cue-memory', 'flickering-atari', or 'gym:<id>' for any Gymnasium id."""
     options: dict[str, Any] = field(default_factory=dict)
     """Keyword options of the env family (e.g. noise_length for mountain-hike); validated by the factory."""
+    validation_envs: int = 0
+    """Envs run beside training with ``options`` updated by ``validation_options`` (0: none)."""
+    validation_options: dict[str, Any] = field(default_factory=dict)
+    """Option overrides for the validation envs (e.g. the held-out background videos)."""
+    validation_steps_per_update: int = 1
+    """Steps of every validation env per update (the authors' code: 1)."""
 
 
 @dataclass(frozen=True)

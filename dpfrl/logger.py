@@ -91,6 +91,8 @@ class RunLogger:
 
 
 def _tb_name(key: str) -> str:
+    if key.startswith("validation_"):
+        return f"validation/{key[len('validation_'):]}"
     if key in ("episode_return", "score", "episodes"):
         return f"rollout/{key}"
     if key in ("fps", "updates", "time"):

@@ -78,3 +78,17 @@ def resolve(preset: str, model: str | None = None, algo: str | None = None) -> T
         fields = {**ALGO_DEFAULTS[algo], "name": algo}
         config = dataclasses.replace(config, algo=dataclasses.replace(config.algo, **fields))
     return config
+
+
+# Options beyond the paper that make Mountain Hike learn within minutes on a CPU (measured in
+# docs/reproduction.md): the Gaussian acts in [-1, 1] units mapped onto the action bounds, and rewards are
+# scaled by 0.01 so the value loss does not dominate the clipped global gradient norm.
+FAST_MOUNTAIN_HIKE = {"model.action_scaling": True, "algo.reward_scale": 0.01}
+
+# The main job (`dpfrl demo`, the README's first command)
+DEMO = {
+    "preset": "mountain-hike-l0",
+    "algo": "a2c",
+    "overrides": {**FAST_MOUNTAIN_HIKE, "total_steps": 240_000, "log_interval": 8_000, "eval_episodes": 100,
+                  "checkpoint_interval": 80_000},
+}

@@ -31,6 +31,7 @@ from dpfrl.logger import EpisodeStats, RunLogger
 from dpfrl.particle_filter import StepNoise
 from dpfrl.ppo import ppo_update
 from dpfrl.storage import Rollout, RolloutBuilder
+from dpfrl.validation import ValidationRunner
 
 __all__ = ["Trainer", "build_model", "make_optimizer", "resolve_device"]
 
@@ -76,6 +77,11 @@ class Trainer:
         self.episode_start = torch.ones(a.num_envs, dtype=torch.bool, device=self.device)
         self.prev_done = torch.zeros(a.num_envs, dtype=torch.bool, device=self.device)
         self.state = self.model.initial_state(a.num_envs)
+        self.validation = None
+        e = config.env
+        if e.validation_envs:
+            self.validation = ValidationRunner(e.name, {**e.options, **e.validation_options}, e.validation_envs,
+                                               config.seed, self.model, self.device)
         self._kept_lines = self._restore(resume) if resume is not None else None
         self._progress = progress
         self.logger: RunLogger | None = None  # opened by train(): nothing is written before it
@@ -124,6 +130,8 @@ class Trainer:
             terms["grad_norm"] = apply_gradients(self.model, self.optimizer, loss, a.max_grad_norm)
         self.updates += 1
         terms["ess"] = float(rollout.ess.mean())
+        if self.validation is not None:
+            self.validation.run(self.config.env.validation_steps_per_update, self.generator)
         return terms
 
     # ----- loop -----
@@ -168,6 +176,8 @@ class Trainer:
         metrics = {"step": self.step, "updates": self.updates, "fps": fps, "time": elapsed,
                    "episode_return": self.stats.mean_recent(), "score": self.stats.score(),
                    "episodes": self.stats.episodes}
+        if self.validation is not None:
+            metrics.update(self.validation.metrics())
         metrics.update({k: float(np.mean(v)) for k, v in acc.items()})
         self.logger.log(metrics)
 
@@ -206,6 +216,7 @@ class Trainer:
             "window": [r.to_tensors() for r in self.window],
             "stats": self.stats.state_dict(),
             "metrics_lines": self.logger.lines if self.logger is not None else 0,
+            "validation": None if self.validation is None else self.validation.state_dict(),
         }
 
     def save(self) -> Path:
@@ -221,6 +232,8 @@ class Trainer:
         torch.set_rng_state(data["torch_rng"])
         template = self.model.initial_state(self.config.algo.num_envs)
         self.stats.load_state_dict(data["stats"])
+        if self.validation is not None and data.get("validation") is not None:
+            self.validation.load_state_dict(data["validation"])
         if data["env_state"] is not None:
             load_env_state(self.env, data["env_state"])
             self.obs, self.episode_start, self.prev_done = (data[k].to(self.device) for k in

@@ -110,3 +110,16 @@ def test_training_on_cuda_when_available(tmp_path):
         pytest.skip("no CUDA device")
     _, summary = train(tiny_config(device="cuda"), tmp_path / "run")
     assert summary["step"] == 400
+
+
+def test_validation_envs_are_logged_separately_and_resume_exactly(tmp_path):
+    env = dataclasses.replace(tiny_config().env, validation_envs=2, validation_options={"noise_length": 3},
+                              validation_steps_per_update=5)
+    full = dataclasses.replace(tiny_config(total_steps=800), env=env)
+    train(full, tmp_path / "full")
+    lines = metrics(tmp_path / "full")
+    assert "validation_return" in lines[-1] and lines[-1]["validation_return"] is not None
+    train(dataclasses.replace(full, total_steps=400), tmp_path / "split")
+    data = load_checkpoint(tmp_path / "split")
+    train(full, tmp_path / "split", resume=data)
+    assert metrics(tmp_path / "split") == lines
