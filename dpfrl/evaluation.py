@@ -22,7 +22,7 @@ import torch
 from dpfrl.actor_critic import ActorCritic
 from dpfrl.checkpoint import find_checkpoint, load_checkpoint
 from dpfrl.config import TrainConfig, config_from_dict
-from dpfrl.envs.factory import make_vec_env
+from dpfrl.envs.factory import accepts_option, make_vec_env
 from dpfrl.trainer import build_model, resolve_device
 
 __all__ = ["DEFAULT_EVAL_SEED", "VIDEO_SUFFIXES", "evaluate", "load_policy"]
@@ -60,8 +60,9 @@ def evaluate(model: ActorCritic, config: TrainConfig, episodes: int, seed: int =
 
     Actions are the distribution's mode (``deterministic``) or samples; sampled actions and the belief
     noise come from ``torch.Generator().manual_seed(seed)``, so equal arguments give identical results.
-    ``video_path`` (.gif or .mp4, never overwritten) records env 0's first complete episode. The model is
-    moved to ``device``.
+    ``video_path`` (.gif or .mp4, never overwritten) records env 0's first complete episode; envs that can
+    report their clean frame (Atari's ``return_clean_frame``) show it to the left of the policy's view. The
+    model is moved to ``device``.
     """
     if episodes < 1:
         raise ValueError(f"episodes: expected >= 1, got {episodes}")
@@ -72,7 +73,7 @@ def evaluate(model: ActorCritic, config: TrainConfig, episodes: int, seed: int =
     dev = resolve_device(device)
     model.to(dev)
     n = int(num_envs or min(episodes, 16))
-    env = make_vec_env(config.env.name, config.env.options, n, seed)
+    env = make_vec_env(config.env.name, _env_options(config, video is not None), n, seed)
     try:
         obs, info = env.reset(seed=seed)
         recorder = _Recorder(env, obs, info) if video is not None else None
@@ -104,6 +105,15 @@ def evaluate(model: ActorCritic, config: TrainConfig, episodes: int, seed: int =
     return {"episodes": len(returns), "mean": float(arr.mean()), "std": float(arr.std()), "min": float(arr.min()),
             "max": float(arr.max()), "returns": returns, "deterministic": bool(deterministic), "seed": int(seed),
             "mean_ess": float(np.mean(ess)) if ess else float("nan")}
+
+
+def _env_options(config: TrainConfig, video: bool) -> dict[str, Any]:
+    """The env options; for a video, also ``return_clean_frame`` where the env family takes it (Atari), so the
+    video shows the clean frame beside the policy's flickered view."""
+    options = dict(config.env.options)
+    if video and accepts_option(config.env.name, "return_clean_frame"):
+        options["return_clean_frame"] = True
+    return options
 
 
 # ----------------------------------------------------------------------------- video

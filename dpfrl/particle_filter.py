@@ -88,8 +88,15 @@ class BeliefConfig:
         if self.hidden_size < 1:
             raise ValueError(f"hidden_size: expected >= 1, got {self.hidden_size}")
         check_alpha(self.alpha)
-        if self.fobs_input not in ("obs", "obs_action"):
-            raise ValueError(f"fobs_input: expected 'obs' or 'obs_action', got {self.fobs_input!r}")
+        choices = {"cell": ("pfgru", "pflstm"), "activation": ("tanh", "relu"), "fobs_input": ("obs", "obs_action"),
+                   "summary": ("mgf", "mean", "gru"), "mgf_activation": ("exp", "relu"), "mgf_output": ("log", "value")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}: expected one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if self.cell == "pflstm" and self.activation != "tanh":
+            raise ValueError(f"activation: PF-LSTM uses tanh only, got {self.activation!r}")
+        if self.num_mgf_features < 1:
+            raise ValueError(f"num_mgf_features: expected >= 1, got {self.num_mgf_features}")
 
 
 class ParticleFilter(nn.Module):

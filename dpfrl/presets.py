@@ -8,12 +8,13 @@ any field.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 from dpfrl.actor_critic import MODEL_KINDS, ModelConfig
 from dpfrl.config import AlgoConfig, ConfigError, EnvConfig, TrainConfig
 from dpfrl.particle_filter import BeliefConfig
 
-__all__ = ["ALGO_DEFAULTS", "PRESETS", "REFERENCES", "get_preset", "preset_names", "resolve"]
+__all__ = ["ALGO_DEFAULTS", "ATARI_GAMES", "PRESETS", "REFERENCES", "get_preset", "preset_names", "resolve"]
 
 # Mountain Hike reference returns over 4,000 episodes (SPEC section 3)
 MH_REFERENCES = {"random": -361.0, "true-state oracle": -87.5}
@@ -40,11 +41,41 @@ def _cue_memory() -> TrainConfig:
     )
 
 
+# The paper's ten Flickering / Natural Flickering Atari games (Tables 2 and 3)
+ATARI_GAMES = ("Pong", "ChopperCommand", "MsPacman", "Centipede", "BeamRider", "Frostbite", "Bowling", "IceHockey",
+               "DoubleDunk", "Asteroids")
+FLICKERING_PREFIX, NATURAL_PREFIX = "flickering-atari-", "natural-flickering-atari-"
+
+
+def _atari(game: str, natural: bool) -> TrainConfig:
+    """Flickering (or Natural Flickering) Atari with the paper's settings (Sec 4.3 and appendix).
+
+    A2C, 16 envs x 5 steps, RMSprop, lr 1e-4 (the paper's DPFRL and GRU rate; a comment in the authors'
+    Atari command reads 2e-4), gamma 0.99, H=256, K=15, action encoding 128, alpha 0.5, 25M agent steps,
+    flicker probability 0.5. Natural adds 16 validation envs on the held-out background videos.
+    """
+    options: dict = {"game": game, "flicker_prob": 0.5}
+    validation: dict = {}
+    if natural:
+        options.update(natural=True, videos="default", video_split="train")
+        validation = {"validation_envs": 16, "validation_options": {"video_split": "validation"}}
+    belief = BeliefConfig(hidden_size=256, num_particles=15, alpha=0.5)
+    return TrainConfig(
+        env=EnvConfig("flickering-atari", options, **validation),
+        model=ModelConfig(hidden_size=256, action_encoding=128, belief=belief),
+        algo=AlgoConfig(name="a2c", num_envs=16, num_steps=5, bptt_steps=5, lr=1e-4, optimizer="rmsprop",
+                        gamma=0.99),
+        total_steps=25_000_000, log_interval=20_000, checkpoint_interval=500_000,
+    )
+
+
 PRESETS = {
     "mountain-hike-l0": lambda: _mountain_hike(0),
     "mountain-hike-l50": lambda: _mountain_hike(50),
     "mountain-hike-l100": lambda: _mountain_hike(100),
     "cue-memory": _cue_memory,
+    **{f"{FLICKERING_PREFIX}{g}": functools.partial(_atari, g, False) for g in ATARI_GAMES},
+    **{f"{NATURAL_PREFIX}{g}": functools.partial(_atari, g, True) for g in ATARI_GAMES},
 }
 
 REFERENCES = {name: MH_REFERENCES for name in PRESETS if name.startswith("mountain-hike")}
@@ -60,9 +91,27 @@ def preset_names() -> list[str]:
 
 
 def get_preset(name: str) -> TrainConfig:
-    if name not in PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; known presets: {', '.join(preset_names())}")
-    return PRESETS[name]()
+    """The preset ``name``; besides :data:`PRESETS`, ``flickering-atari-<Game>`` and
+    ``natural-flickering-atari-<Game>`` name any game the installed ale-py knows (e.g. ``Breakout``)."""
+    if name in PRESETS:
+        return PRESETS[name]()
+    for prefix, natural in ((NATURAL_PREFIX, True), (FLICKERING_PREFIX, False)):
+        if name.startswith(prefix):
+            return _atari(_check_atari_game(name, name[len(prefix):]), natural)
+    raise ConfigError(f"unknown preset {name!r}; known presets: {', '.join(preset_names())} "
+                      f"(and {FLICKERING_PREFIX}<Game> / {NATURAL_PREFIX}<Game> for any ALE game)")
+
+
+def _check_atari_game(preset: str, game: str) -> str:
+    try:
+        from dpfrl.envs.atari import resolve_game
+    except ImportError as exc:
+        raise ConfigError(f"preset {preset!r} needs the atari extra: pip install 'dpfrl[atari]' ({exc})") from None
+    try:
+        resolve_game(game)
+    except ValueError as exc:
+        raise ConfigError(f"unknown preset {preset!r}: {exc}") from None
+    return game
 
 
 def resolve(preset: str, model: str | None = None, algo: str | None = None) -> TrainConfig:
@@ -82,8 +131,9 @@ def resolve(preset: str, model: str | None = None, algo: str | None = None) -> T
 
 # Options beyond the paper that make Mountain Hike learn within minutes on a CPU (measured in
 # docs/reproduction.md): the Gaussian acts in [-1, 1] units mapped onto the action bounds, and rewards are
-# scaled by 0.01 so the value loss does not dominate the clipped global gradient norm.
-FAST_MOUNTAIN_HIKE = {"model.action_scaling": True, "algo.reward_scale": 0.01}
+# scaled by 0.01 so the value loss does not dominate the clipped global gradient norm; the entropy weight
+# is scaled with them, so the policy objective is the paper's times 0.01.
+FAST_MOUNTAIN_HIKE = {"model.action_scaling": True, "algo.reward_scale": 0.01, "algo.entropy_coef": 1e-4}
 
 # The main job (`dpfrl demo`, the README's first command)
 DEMO = {

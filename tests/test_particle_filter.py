@@ -152,7 +152,7 @@ def test_bad_inputs_raise_value_errors():
     with pytest.raises(ValueError, match="alpha"):
         BeliefConfig(alpha=2.0)
     with pytest.raises(ValueError, match="summary"):
-        ParticleFilter(BeliefConfig(summary="max"), OBS, ACT)
+        BeliefConfig(summary="max")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -36,6 +36,13 @@ value is detected (:func:`detect_background_value`): the most frequent gray valu
 half (rows and columns 21..62) of 84x84 frames from the same C++ preprocessing under random
 actions. The centre matters: on the whole frame Ice Hockey's black border and scoreboard (55% of
 the pixels) outvote the ice (38%); the centre recovers all ten listed values exactly.
+
+Options. Every choice is a JSON-able constructor argument, so configs can name it: ``natural=True``
+selects Natural Flickering Atari with ``videos`` (``"default"``: the offline scikit-image videos, or a path
+to a video file, a folder of videos, or an ``.npy``/``.npz`` array in the authors' ``[video, frame, channel,
+84, 84]`` layout), ``video_split`` (``"train"`` or ``"validation"``: disjoint built-in sets for the default,
+else 80/20 by whole videos, see :func:`dpfrl.envs.backgrounds.load_videos`) and ``min_video_frames``.
+The Python API may instead pass a :class:`~dpfrl.envs.backgrounds.BackgroundVideos` as ``background``.
 """
 
 from __future__ import annotations
@@ -49,7 +56,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from dpfrl.envs.backgrounds import BackgroundVideos
+from dpfrl.envs.backgrounds import SPLITS, BackgroundVideos, load_videos
 
 # The authors' background gray values (/255 scale), by ALE rom id.
 BACKGROUND_GRAY = {
@@ -148,6 +155,27 @@ def background_gray_value(game: str) -> float:
     return BACKGROUND_GRAY[game] if game in BACKGROUND_GRAY else detect_background_value(game)
 
 
+def _background(background: BackgroundVideos | None, natural: bool, videos: str, video_split: str,
+                min_video_frames: int) -> BackgroundVideos | None:
+    """The background videos the constructor arguments select (None: plain Flickering Atari)."""
+    if not isinstance(natural, bool):
+        raise ValueError(f"natural must be true or false, got {natural!r}")
+    if video_split not in SPLITS:
+        raise ValueError(f"unknown video_split {video_split!r}; use 'train' or 'validation'")
+    if background is not None:
+        if not isinstance(background, BackgroundVideos):
+            raise ValueError(f"background must be a BackgroundVideos (or use natural=true, videos=...), "
+                             f"got {type(background).__name__}")
+        if videos != "default":
+            raise ValueError("pass either background (a BackgroundVideos) or videos, not both")
+        return background
+    if not natural:
+        if videos != "default":
+            raise ValueError(f"videos={videos!r} needs natural=true (Natural Flickering Atari)")
+        return None
+    return load_videos(videos, video_split, min_video_frames)
+
+
 class FlickeringAtariVecEnv(VectorEnv):
     """Flickering Atari (``background=None``) or Natural Flickering Atari on ale-py's C++ vector env.
 
@@ -166,18 +194,34 @@ class FlickeringAtariVecEnv(VectorEnv):
         seed: seeds the games (env i gets ``seed + i``) and the flicker/background generators.
         flicker_prob: probability that an observation is blanked, per env per step.
         num_threads: C++ worker threads (default: ``min(num_envs, cpu_count)``).
-        background: None for Flickering Atari, or videos for Natural Flickering Atari.
+        background: videos for Natural Flickering Atari given as an object (Python API); implies
+            ``natural`` and excludes ``videos``.
+        natural: Natural Flickering Atari with the background videos named by ``videos``.
+        videos: ``"default"`` (offline scikit-image videos) or a path to a video file, a folder of
+            videos or an ``.npy``/``.npz`` array file ``[video, frame, channel, 84, 84]`` (natural only).
+        video_split: ``"train"`` or ``"validation"``, disjoint sets of the ``videos`` source.
+        min_video_frames: every loaded video must have at least this many frames (built-in videos
+            shorter than this are left out).
         return_clean_frame: add ``info["raw_frame"]`` (e.g. for video recording).
         max_episode_steps: truncate each game after this many agent steps (default: ALE's
             108,000 emulator frames).
+
+    Bad options (unknown game, bad video source, ...) raise ValueError with one line.
     """
 
     def __init__(self, game: str, *, num_envs: int = 16, seed: int = 0, flicker_prob: float = 0.5,
                  num_threads: int | None = None, background: BackgroundVideos | None = None,
-                 return_clean_frame: bool = False, max_episode_steps: int | None = None):
+                 natural: bool = False, videos: str = "default", video_split: str = "train",
+                 min_video_frames: int = 16, return_clean_frame: bool = False,
+                 max_episode_steps: int | None = None):
         self.game = resolve_game(game)
-        if not 0.0 <= flicker_prob <= 1.0:
-            raise ValueError(f"flicker_prob must be in [0, 1], got {flicker_prob}")
+        if isinstance(flicker_prob, bool) or not isinstance(flicker_prob, (int, float)) or not 0.0 <= flicker_prob <= 1.0:
+            raise ValueError(f"flicker_prob must be a number in [0, 1], got {flicker_prob!r}")
+        if max_episode_steps is not None and (isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int)
+                                              or max_episode_steps < 1):
+            raise ValueError(f"max_episode_steps must be an integer >= 1 or null, got {max_episode_steps!r}")
+        background = _background(background, natural, videos, video_split, min_video_frames)
+        self.natural, self.videos, self.video_split = background is not None, videos, video_split
         self.num_envs, self.flicker_prob, self.background = int(num_envs), float(flicker_prob), background
         self.return_clean_frame, self.max_episode_steps = return_clean_frame, max_episode_steps
         threads = num_threads or min(self.num_envs, os.cpu_count() or 1)

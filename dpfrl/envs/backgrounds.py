@@ -16,6 +16,9 @@ Sources:
   with scikit-image (plus its animated GIF for training); the training and validation splits
   use disjoint source images.
 
+:func:`load_videos` names any of these by one JSON-able string (``"default"`` or a path) plus a split, which
+is how the env options of Natural Flickering Atari select them.
+
 Every bad input raises :class:`VideoSourceError` with one line naming the path and the problem.
 """
 
@@ -39,6 +42,12 @@ _DEFAULT_IMAGES = {
                    "cell.png", "clock_motion.png"),
 }
 _DEFAULT_GIF = "no_time_for_that_tiny.gif"  # animated, training split only
+ARRAY_EXTENSIONS = (".npy", ".npz")
+SPLITS = ("train", "validation")
+VALIDATION_FRACTION = 0.2
+"""Share of a user source's videos (whole videos, at least one) held out as the validation split."""
+SPLIT_SEED = 0
+"""Seed of the permutation that splits a user source (fixed, so every run gets the same split)."""
 
 
 class VideoSourceError(ValueError):
@@ -257,3 +266,59 @@ def _default_videos(split: str, per_image: int = 2, n_frames: int = 128) -> Back
     if split == "train" and (folder / _DEFAULT_GIF).exists():
         videos.append(resize_frames(to_gray(iio.imread(folder / _DEFAULT_GIF, index=None))))
     return BackgroundVideos(videos, source=f"scikit-image default ({split})")
+
+
+def load_videos(source: str | PathLike = "default", split: str = "train", min_frames: int = 16) -> BackgroundVideos:
+    """The background videos named by ``source`` (a string, so it fits in a JSON config), split ``split``.
+
+    * ``"default"``: the offline scikit-image videos (:meth:`BackgroundVideos.default`); ``split`` picks one
+      of its two disjoint sets. Built-in videos shorter than ``min_frames`` are left out (the 24-frame GIF
+      for ``min_frames > 24``); none left raises.
+    * a ``.npy`` / ``.npz`` file: the authors' ``[video, frame, channel, 84, 84]`` uint8 layout
+      (:meth:`BackgroundVideos.from_array_file`).
+    * any other path: a video file or a folder of them (:meth:`BackgroundVideos.from_paths`); a folder
+      literally named ``default`` is written ``./default``.
+
+    A user source is split by whole videos into disjoint parts with :meth:`BackgroundVideos.split`
+    (:data:`VALIDATION_FRACTION` = 0.2 of the videos, at least one, for ``"validation"``; the rest for
+    ``"train"``; permutation seed :data:`SPLIT_SEED`), so it needs at least 2 videos. Loaded sources are
+    cached per process (keyed by path, modification time and ``min_frames``), so the training and the
+    validation envs read a folder once. Bad input raises :class:`VideoSourceError` (one line).
+    """
+    if split not in SPLITS:
+        raise VideoSourceError(f"unknown video split {split!r}; use 'train' or 'validation'")
+    if isinstance(min_frames, bool) or not isinstance(min_frames, int) or min_frames < 1:
+        raise VideoSourceError(f"min_video_frames: expected an integer >= 1, got {min_frames!r}")
+    if not isinstance(source, (str, PathLike)) or not str(source).strip():
+        raise VideoSourceError(f"videos: expected 'default' or a path to a video file, folder or .npy/.npz file, "
+                               f"got {source!r}")
+    if str(source) == "default":
+        return _default_subset(split, min_frames)
+    path = Path(source).expanduser()
+    if not path.exists():
+        raise VideoSourceError(f"{path}: path does not exist")
+    videos = _load_user_videos(str(path.resolve()), path.stat().st_mtime_ns, min_frames)
+    try:
+        train, validation = videos.split(VALIDATION_FRACTION, seed=SPLIT_SEED)
+    except VideoSourceError as exc:
+        raise VideoSourceError(f"{exc} (the train and validation splits need disjoint videos)") from None
+    return train if split == "train" else validation
+
+
+@functools.lru_cache(maxsize=4)
+def _load_user_videos(path: str, mtime_ns: int, min_frames: int) -> BackgroundVideos:
+    del mtime_ns  # part of the cache key only
+    if Path(path).suffix.lower() in ARRAY_EXTENSIONS and Path(path).is_file():
+        return BackgroundVideos.from_array_file(path, min_frames=min_frames)
+    return BackgroundVideos.from_paths(path, min_frames=min_frames)
+
+
+def _default_subset(split: str, min_frames: int) -> BackgroundVideos:
+    videos = BackgroundVideos.default(split)
+    keep = [i for i in range(len(videos)) if videos.lengths[i] >= min_frames]
+    if len(keep) == len(videos):
+        return videos
+    if not keep:
+        raise VideoSourceError(f"{videos.source}: no built-in video has min_frames={min_frames} frames "
+                               f"(longest: {int(videos.lengths.max())})")
+    return BackgroundVideos([videos.video(i) for i in keep], source=videos.source)

@@ -13,7 +13,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["ENV_FAMILIES", "EnvError", "EpisodeStatistics", "make_vec_env"]
+__all__ = ["ENV_FAMILIES", "EnvError", "EpisodeStatistics", "accepts_option", "make_vec_env"]
 
 ENV_FAMILIES = ("mountain-hike", "cue-memory", "flickering-atari", "gym:<id>")
 
@@ -46,6 +46,17 @@ def check_options(cls, options: dict[str, Any], name: str) -> None:
     for key in options:
         if key not in known:
             raise EnvError(f"unknown option {key!r} for env {name!r}; known options: {', '.join(known)}")
+
+
+def accepts_option(name: str, option: str) -> bool:
+    """Whether env family ``name`` takes the keyword option ``option`` (False for ``gym:<id>`` and unknown names)."""
+    if name.startswith("gym:"):
+        return False
+    try:
+        cls = _env_class(name)
+    except EnvError:
+        return False
+    return option in inspect.signature(cls.__init__).parameters
 
 
 def make_vec_env(name: str, options: dict[str, Any], num_envs: int, seed: int) -> gym.vector.VectorEnv:

@@ -1,0 +1,53 @@
+"""Config validation and overrides: one clear error per bad key or value."""
+
+import pytest
+
+from dpfrl.config import ConfigError, TrainConfig, apply_overrides, config_from_dict
+from dpfrl.presets import get_preset, preset_names, resolve
+
+
+def test_presets_have_paper_settings():
+    for l in (0, 50, 100):
+        c = get_preset(f"mountain-hike-l{l}")
+        assert c.env.options["noise_length"] == l
+        assert (c.model.hidden_size, c.model.belief.num_particles, c.model.belief.alpha) == (128, 30, 0.9)
+        assert (c.model.action_encoding, c.model.obs_hidden) == (64, (64, 64))
+        a = c.algo
+        assert (a.name, a.num_envs, a.num_steps, a.lr, a.rms_alpha, a.eps, a.max_grad_norm) == (
+            "a2c", 16, 5, 1e-4, 0.99, 1e-5, 0.5)
+        assert (a.value_coef, a.entropy_coef, a.gamma, c.total_steps) == (0.5, 0.01, 0.99, 25_000_000)
+    assert "cue-memory" in preset_names()
+
+
+def test_overrides_round_trip_and_types():
+    c = apply_overrides(get_preset("mountain-hike-l0"), ["algo.lr=3e-4", "model.belief.num_particles=10",
+                                                         "model.obs_hidden=[32, 32]", "env.options.noise_length=7",
+                                                         "model.belief.resample=false"])
+    assert c.algo.lr == 3e-4 and c.model.belief.num_particles == 10 and c.model.obs_hidden == (32, 32)
+    assert c.env.options["noise_length"] == 7 and c.model.belief.resample is False
+    assert config_from_dict(TrainConfig, c.to_dict()) == c
+
+
+@pytest.mark.parametrize("override,needle", [
+    ("algo.nope=1", "unknown config key"),
+    ("nope.lr=1", "unknown config key"),
+    ("algo.lr=fast", "algo.lr"),
+    ("algo.num_envs=2.5", "algo.num_envs"),
+    ("algo.gamma=1.5", "algo.gamma"),
+    ("model.kind=lstm", "model.kind"),
+    ("model.belief.num_particles=0", "num_particles"),
+    ("model.belief.summary=max", "summary"),
+    ("algo.bptt_steps=7", "bptt_steps"),
+    ("model.belief.hidden_size=8", "model.hidden_size"),
+    ("model.belief.resample=1", "true or false"),
+])
+def test_bad_overrides(override, needle):
+    with pytest.raises(ConfigError, match=needle):
+        apply_overrides(get_preset("mountain-hike-l0"), [override])
+
+
+def test_resolve_switches_model_and_algo():
+    c = resolve("mountain-hike-l0", "gru", "ppo")
+    assert c.model.kind == "gru" and c.algo.name == "ppo" and c.algo.num_steps == 64
+    with pytest.raises(ConfigError, match="unknown preset"):
+        resolve("nope")
