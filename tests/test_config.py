@@ -7,9 +7,9 @@ from dpfrl.presets import get_preset, preset_names, resolve
 
 
 def test_presets_have_paper_settings():
-    for l in (0, 50, 100):
-        c = get_preset(f"mountain-hike-l{l}")
-        assert c.env.options["noise_length"] == l
+    for length in (0, 50, 100):
+        c = get_preset(f"mountain-hike-l{length}")
+        assert c.env.options["noise_length"] == length
         assert (c.model.hidden_size, c.model.belief.num_particles, c.model.belief.alpha) == (128, 30, 0.9)
         assert (c.model.action_encoding, c.model.obs_hidden) == (64, (64, 64))
         a = c.algo
