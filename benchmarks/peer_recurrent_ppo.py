@@ -1,0 +1,226 @@
+"""Peer benchmark: our end-to-end training throughput vs sb3-contrib's RecurrentPPO on the same Flickering Atari env.
+
+    python benchmarks/peer_recurrent_ppo.py [--seconds 60] [--threads 1] [--game Pong] [--json out.json]
+
+Both sides train on the same env configuration -- our :class:`~dpfrl.envs.atari.FlickeringAtariVecEnv`
+(ale-py's batched C++ vector env, one 84x84 gray frame, flicker probability 0.5, sticky actions, 16 envs)
+-- in one process, one after the other:
+
+* ours: the ``flickering-atari-<Game>`` preset (A2C, 16 envs x 5 steps, DPFRL K=15 H=256 by default), the
+  same loop as ``dpfrl bench``'s end-to-end figure (``trainer.update(trainer.collect())``).
+* peer: ``RecurrentPPO("CnnLstmPolicy")`` with 16 envs, 32-step rollouts and 1 epoch over the rollout as
+  one minibatch (``--batch-size``, default 16*32: one gradient step per rollout, as A2C takes), its other
+  settings at their defaults (NatureCNN + LSTM 256), through :class:`SB3FlickeringAtari`.
+
+Figures are agent steps (summed over envs) per second of wall time over ``--seconds`` each, after one
+warm-up rollout+update. The JSON line holds both, their ratio (ours / peer) and the thread settings.
+``--threads N`` sets ``torch.set_num_threads(N)`` and the C++ env's worker threads for both sides.
+
+Needs the ``peers`` extra (``pip install 'dpfrl[peers]'``); without it the script says so and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+INSTALL_HINT = "peer_recurrent_ppo: sb3-contrib is not installed; install it with: pip install 'dpfrl[peers]'"
+
+
+def _sb3():
+    try:
+        import sb3_contrib
+        import stable_baselines3
+        from stable_baselines3.common.vec_env import VecEnv
+    except ImportError:
+        return None
+    return sb3_contrib, stable_baselines3, VecEnv
+
+
+def make_adapter(vec_env_base):
+    """The SB3 VecEnv adapter class, built on SB3's ``VecEnv`` (imported lazily, as SB3 is optional)."""
+
+    class SB3FlickeringAtari(vec_env_base):
+        """SB3 ``VecEnv`` over a gymnasium NEXT_STEP vector env that reports the dpfrl info arrays.
+
+        SB3 resets an env inside the step that ends its episode; NEXT_STEP envs return the terminal
+        observation at that step and the reset observation one step later (ignoring that step's
+        action, reward 0). A batched C++ env cannot step one env alone, so this adapter keeps the
+        env's timing: at a done step ``obs[i]`` is the terminal observation, also given as
+        ``infos[i]["terminal_observation"]`` (with ``TimeLimit.truncated``), and the next step, whose
+        action the env ignores, brings the reset observation with reward 0 and no done. That costs the
+        peer one ignored action per training episode (Pong has no lives: about one step in 800-4000),
+        and keeps the env work -- the thing a throughput comparison needs equal -- the same as ours.
+        ``infos[i]["episode"]`` carries the unclipped full-game return and length (SB3's Monitor keys).
+        Observations are uint8 ``[N, 1, 84, 84]`` (channel first), actions discrete.
+        """
+
+        def __init__(self, env):
+            self.env = env
+            super().__init__(env.num_envs, env.single_observation_space, env.single_action_space)
+            self._actions = None
+
+        def reset(self):
+            seed = self._seeds[0] if getattr(self, "_seeds", None) else None
+            obs, _ = self.env.reset(seed=seed)
+            self._reset_seeds()
+            return obs
+
+        def step_async(self, actions) -> None:
+            self._actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+
+        def step_wait(self):
+            obs, reward, terminated, truncated, info = self.env.step(self._actions)
+            dones = terminated | truncated
+            infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+            for i in np.flatnonzero(dones):
+                infos[i]["terminal_observation"] = obs[i]
+                infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+            for i in np.flatnonzero(info["episode_done"]):
+                infos[i]["episode"] = {"r": float(info["episode_return"][i]), "l": int(info["episode_length"][i])}
+            return obs, reward.astype(np.float32), dones, infos
+
+        def close(self) -> None:
+            self.env.close()
+
+        def get_attr(self, attr_name, indices=None):
+            return [getattr(self.env, attr_name, None) for _ in self._get_indices(indices)]
+
+        def set_attr(self, attr_name, value, indices=None) -> None:
+            setattr(self.env, attr_name, value)
+
+        def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+            return [getattr(self.env, method_name)(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False for _ in self._get_indices(indices)]
+
+        def _get_indices(self, indices):
+            if indices is None:
+                return range(self.num_envs)
+            return [indices] if isinstance(indices, int) else list(indices)
+
+    return SB3FlickeringAtari
+
+
+def measure_ours(game: str, model: str, seconds: float, threads: int | None, num_envs: int) -> dict[str, Any]:
+    from dpfrl.config import apply_overrides
+    from dpfrl.presets import resolve
+    from dpfrl.trainer import Trainer
+
+    overrides = [f"algo.num_envs={num_envs}"]
+    if threads:
+        overrides += [f"torch_threads={threads}", f"env.options.num_threads={threads}"]
+    config = apply_overrides(resolve(f"flickering-atari-{game}", model), overrides)
+    a = config.algo
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(config, tmp, progress=False)
+        trainer.update(trainer.collect())  # warm-up
+        calls, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            trainer.update(trainer.collect())
+            calls += 1
+        elapsed = time.perf_counter() - start
+        trainer.env.close()
+    return {"sps": calls * a.num_envs * a.num_steps / elapsed, "updates": calls, "seconds": elapsed,
+            "config": {"algo": a.name, "model": config.model.kind, "num_envs": a.num_envs, "num_steps": a.num_steps,
+                       "hidden_size": config.model.hidden_size,
+                       "num_particles": config.model.belief.num_particles if model == "dpfrl" else None}}
+
+
+def measure_peer(game: str, seconds: float, threads: int | None, num_envs: int, n_steps: int, batch_size: int,
+                 n_epochs: int) -> dict[str, Any]:
+    sb3_contrib, _, vec_env_base = _sb3()
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from dpfrl.envs.atari import FlickeringAtariVecEnv
+
+    class Timer(BaseCallback):
+        """Times whole rollout+update cycles: from the 2nd rollout start (after a warm-up cycle) on."""
+
+        def __init__(self):
+            super().__init__()
+            self.starts: list[tuple[float, int]] = []
+            self.stop = False
+
+        def _on_rollout_start(self) -> None:
+            self.starts.append((time.perf_counter(), self.num_timesteps))
+            if len(self.starts) >= 2 and self.starts[-1][0] - self.starts[1][0] >= seconds:
+                self.stop = True
+
+        def _on_step(self) -> bool:
+            return not self.stop
+
+    env = FlickeringAtariVecEnv(game, num_envs=num_envs, seed=0, flicker_prob=0.5, num_threads=threads)
+    venv = make_adapter(vec_env_base)(env)
+    model = sb3_contrib.RecurrentPPO("CnnLstmPolicy", venv, n_steps=n_steps, batch_size=batch_size,
+                                     n_epochs=n_epochs, learning_rate=1e-4, gamma=0.99, seed=0, device="cpu",
+                                     verbose=0)
+    timer = Timer()
+    model.learn(total_timesteps=10**12, callback=timer)
+    (t0, s0), (t1, s1) = timer.starts[1], timer.starts[-1]
+    venv.close()
+    return {"sps": (s1 - s0) / (t1 - t0), "updates": len(timer.starts) - 2, "seconds": t1 - t0,
+            "config": {"algo": "RecurrentPPO", "policy": "CnnLstmPolicy", "num_envs": num_envs, "n_steps": n_steps,
+                       "n_epochs": n_epochs, "batch_size": batch_size,
+                       "lstm_hidden_size": model.policy.lstm_actor.hidden_size}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="measurement time per side")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads and C++ env threads for both sides (default: the libraries' defaults)")
+    parser.add_argument("--game", default="Pong")
+    parser.add_argument("--model", default="dpfrl", help="our policy kind (dpfrl or gru)")
+    parser.add_argument("--num-envs", type=int, default=16)
+    parser.add_argument("--n-steps", type=int, default=32, help="peer rollout length")
+    parser.add_argument("--n-epochs", type=int, default=1, help="peer epochs per rollout")
+    parser.add_argument("--batch-size", type=int, default=None, help="peer minibatch (default num_envs*n_steps)")
+    parser.add_argument("--json", help="also write the result here")
+    args = parser.parse_args(argv)
+    if _sb3() is None:
+        print(INSTALL_HINT, file=sys.stderr)
+        return 2
+    from dpfrl.envs.atari import resolve_game
+
+    try:
+        resolve_game(args.game)
+    except ValueError as exc:
+        print(f"peer_recurrent_ppo: {exc}", file=sys.stderr)
+        return 2
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    ours = measure_ours(args.game, args.model, args.seconds, args.threads, args.num_envs)
+    peer = measure_peer(args.game, args.seconds, args.threads, args.num_envs, args.n_steps,
+                        args.batch_size or args.num_envs * args.n_steps, args.n_epochs)
+    _, sb3, _ = _sb3()
+    import sb3_contrib
+
+    result = {
+        "env": f"flickering-atari-{args.game}", "seconds_per_measurement": args.seconds,
+        "ours_sps": ours["sps"], "peer_sps": peer["sps"], "ours_over_peer": ours["sps"] / peer["sps"],
+        "ours": ours, "peer": peer,
+        "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "env_threads": args.threads,
+                    "torch": torch.__version__, "stable_baselines3": sb3.__version__,
+                    "sb3_contrib": sb3_contrib.__version__, "python": platform.python_version()},
+    }
+    text = json.dumps(result)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as handle:
+            handle.write(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
