@@ -25,11 +25,19 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-def a2c_loss(model: ActorCritic, window: list[Rollout], cfg: AlgoConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """The A2C loss of the newest rollout of ``window`` and its named terms."""
+def a2c_loss(model: ActorCritic, window: list[Rollout], cfg: AlgoConfig,
+             graph: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """The A2C loss of the newest rollout of ``window`` and its named terms.
+
+    ``graph`` (log_prob, entropy, value ``[T, B]`` still attached to the acting graph) skips the
+    recomputation when the BPTT window is the rollout itself; the numbers are identical.
+    """
     current = window[-1]
-    start_state, obs, actions, starts, noise = concat_window(window)
-    out = model.evaluate_sequence(start_state, obs, actions, starts, noise)
+    if graph is not None:
+        out = graph
+    else:
+        start_state, obs, actions, starts, noise = concat_window(window)
+        out = model.evaluate_sequence(start_state, obs, actions, starts, noise)
     t = current.rewards.shape[0]
     log_prob, entropy, values = out["log_prob"][-t:], out["entropy"][-t:], out["value"][-t:]
     returns = n_step_returns(current.rewards, current.values, current.terminated, current.truncated, cfg.gamma)

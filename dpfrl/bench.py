@@ -46,17 +46,26 @@ def _env_only(trainer, seconds: float) -> float:
 
 
 def _policy_only(trainer, seconds: float) -> float:
+    """Acting forward over a stored rollout plus the update, as the trainer runs them, without the env."""
     rollout = trainer.collect()
-    a = trainer.config.algo
+    rollout.graph = None
+    a, model = trainer.config.algo, trainer.model
 
     def act_and_update():
-        with torch.no_grad():
+        graph = {"log_prob": [], "entropy": [], "value": []}
+        with torch.set_grad_enabled(trainer.fused_a2c):
             state = rollout.start_state
             for t in range(a.num_steps):
                 noise = None if rollout.noise is None else rollout.noise.at(t)
-                out = trainer.model.step(state, rollout.obs[t], rollout.episode_starts[t], noise)
-                action = trainer.model.sample(out.dist, False, trainer.generator)
-                state = trainer.model.with_action(out.state, action)
+                out = model.step(state, rollout.obs[t], rollout.episode_starts[t], noise)
+                with torch.no_grad():
+                    action = model.sample(out.dist, False, trainer.generator)
+                graph["log_prob"].append(model.log_prob(out.dist, rollout.actions[t]))
+                graph["entropy"].append(model.entropy(out.dist))
+                graph["value"].append(out.value)
+                state = model.with_action(out.state, action)
+        if trainer.fused_a2c:
+            rollout.graph = {k: torch.stack(v) for k, v in graph.items()}
         trainer.window.clear()
         trainer.update(rollout)
 

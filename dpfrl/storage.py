@@ -38,12 +38,16 @@ class Rollout:
     log_probs: torch.Tensor
     ess: torch.Tensor
     noise: StepNoise | None
+    graph: dict[str, torch.Tensor] | None = None
+    """Transient: the acting graph's log-probs, entropies and values (fused A2C); never checkpointed."""
 
     def to_tensors(self) -> dict[str, Any]:
         """Plain tensors for checkpoints (``torch.load(weights_only=True)`` compatible)."""
         out: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name == "graph":
+                continue
             if f.name == "start_state":
                 out.update({f"start_state.{k}": v for k, v in state_to_tensors(value).items()})
             elif f.name == "noise":
@@ -57,7 +61,7 @@ class Rollout:
     def from_tensors(cls, data: dict[str, Any], state_template: PolicyState) -> Rollout:
         state = {k[len("start_state.") :]: v for k, v in data.items() if k.startswith("start_state.")}
         noise = StepNoise(data["noise.transition"], data["noise.uniforms"]) if "noise.transition" in data else None
-        plain = {f.name: data[f.name] for f in fields(cls) if f.name not in ("start_state", "noise")}
+        plain = {f.name: data[f.name] for f in fields(cls) if f.name not in ("start_state", "noise", "graph")}
         return cls(start_state=tensors_to_state(state_template, state), noise=noise, **plain)
 
 

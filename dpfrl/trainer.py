@@ -24,7 +24,7 @@ from dpfrl.a2c import a2c_loss, apply_gradients
 from dpfrl.actor_critic import ActorCritic
 from dpfrl.checkpoint import save_checkpoint
 from dpfrl.config import TrainConfig
-from dpfrl.cores import state_to_tensors, tensors_to_state
+from dpfrl.cores import detach_state, state_to_tensors, tensors_to_state
 from dpfrl.envs.factory import make_vec_env
 from dpfrl.envs.state import env_state, load_env_state
 from dpfrl.logger import EpisodeStats, RunLogger
@@ -88,25 +88,47 @@ class Trainer:
         self._stop = False
 
     # ----- collection -----
-    @torch.no_grad()
+    @property
+    def fused_a2c(self) -> bool:
+        """A2C whose BPTT window is one rollout keeps the acting graph for the loss instead of re-running it
+        (the same numbers, one forward pass fewer); longer windows and PPO recompute from stored noise."""
+        a = self.config.algo
+        return a.name == "a2c" and a.window_rollouts == 1
+
     def collect(self) -> Rollout:
         """Run ``num_steps`` steps of every env with the current policy."""
         builder = RolloutBuilder(self.state, self.prev_done)
-        for _ in range(self.config.algo.num_steps):
-            noise = self._take_noise()
-            out = self.model.step(self.state, self.obs, self.episode_start, noise)
+        graph: dict[str, list[torch.Tensor]] = {"log_prob": [], "entropy": [], "value": []}
+        with torch.set_grad_enabled(self.fused_a2c):
+            for _ in range(self.config.algo.num_steps):
+                self._collect_step(builder, graph)
+        with torch.no_grad():
+            rollout = builder.build(self._bootstrap_value())
+        if self.fused_a2c:
+            rollout.graph = {k: torch.stack(v) for k, v in graph.items()}
+            self.state = detach_state(self.state)
+        return rollout
+
+    def _collect_step(self, builder: RolloutBuilder, graph: dict[str, list[torch.Tensor]]) -> None:
+        noise = self._take_noise()
+        out = self.model.step(self.state, self.obs, self.episode_start, noise)
+        with torch.no_grad():
             action = self.model.sample(out.dist, False, self.generator)
-            obs, reward, terminated, truncated, info = self.env.step(self.model.env_action(action))
-            self.stats.add(info)
-            builder.add(noise, obs=self.obs, actions=action, episode_starts=self.episode_start,
-                        rewards=self._tensor(reward * self.config.algo.reward_scale, self.model.log_std_ref.dtype),
-                        terminated=self._tensor(terminated), truncated=self._tensor(truncated),
-                        values=out.value, log_probs=self.model.log_prob(out.dist, action), ess=out.ess)
-            self.state = self.model.with_action(out.state, action)
-            # NEXT_STEP autoreset: the step after a done returns the reset obs, so the one after that starts
-            self.episode_start, self.prev_done = self.prev_done, self._tensor(terminated | truncated)
-            self.obs = self._tensor(obs)
-        return builder.build(self._bootstrap_value())
+        log_prob = self.model.log_prob(out.dist, action)
+        if self.fused_a2c:
+            graph["log_prob"].append(log_prob)
+            graph["entropy"].append(self.model.entropy(out.dist))
+            graph["value"].append(out.value)
+        obs, reward, terminated, truncated, info = self.env.step(self.model.env_action(action))
+        self.stats.add(info)
+        builder.add(noise, obs=self.obs, actions=action, episode_starts=self.episode_start,
+                    rewards=self._tensor(reward * self.config.algo.reward_scale, self.model.log_std_ref.dtype),
+                    terminated=self._tensor(terminated), truncated=self._tensor(truncated),
+                    values=out.value.detach(), log_probs=log_prob.detach(), ess=out.ess.detach())
+        self.state = self.model.with_action(out.state, action)
+        # NEXT_STEP autoreset: the step after a done returns the reset obs, so the one after that starts
+        self.episode_start, self.prev_done = self.prev_done, self._tensor(terminated | truncated)
+        self.obs = self._tensor(obs)
 
     def _take_noise(self) -> StepNoise | None:
         noise = self.pending_noise if self.pending_noise is not None else self.model.draw_noise(
@@ -126,7 +148,8 @@ class Trainer:
         if a.name == "ppo":
             terms = ppo_update(self.model, self.optimizer, rollout, a, self.generator)
         else:
-            loss, terms = a2c_loss(self.model, list(self.window), a)
+            loss, terms = a2c_loss(self.model, list(self.window), a, graph=rollout.graph)
+            rollout.graph = None
             terms["grad_norm"] = apply_gradients(self.model, self.optimizer, loss, a.max_grad_norm)
         self.updates += 1
         terms["ess"] = float(rollout.ess.mean())

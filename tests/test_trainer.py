@@ -123,3 +123,21 @@ def test_validation_envs_are_logged_separately_and_resume_exactly(tmp_path):
     data = load_checkpoint(tmp_path / "split")
     train(full, tmp_path / "split", resume=data)
     assert metrics(tmp_path / "split") == lines
+
+
+@pytest.mark.parametrize("kind", ["dpfrl", "gru"])
+def test_fused_a2c_loss_equals_recomputed_loss(tmp_path, kind):
+    from dpfrl.a2c import a2c_loss
+
+    trainer = Trainer(tiny_config(kind), tmp_path, progress=False)
+    assert trainer.fused_a2c
+    rollout = trainer.collect()
+    fused, fused_terms = a2c_loss(trainer.model, [rollout], trainer.config.algo, graph=rollout.graph)
+    recomputed, terms = a2c_loss(trainer.model, [rollout], trainer.config.algo)
+    assert fused_terms == pytest.approx(terms, rel=1e-6, abs=1e-6)
+    fused.backward()
+    grads = [p.grad.clone() for p in trainer.model.parameters() if p.grad is not None]
+    trainer.model.zero_grad()
+    recomputed.backward()
+    for g, p in zip(grads, [p for p in trainer.model.parameters() if p.grad is not None], strict=True):
+        torch.testing.assert_close(g, p.grad, rtol=1e-5, atol=1e-6)
