@@ -48,6 +48,10 @@ def a2c_loss(model: ActorCritic, window: list[Rollout], cfg: AlgoConfig,
     entropy_mean = masked_mean(entropy, mask)
     loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy_mean
     terms = {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean}
+    if "encoding_loss" in out:  # DVRL's model-learning loss on the newest rollout's valid steps
+        encoding = masked_mean(out["encoding_loss"][-t:], mask)
+        loss = loss + cfg.encoding_loss_coef * encoding
+        terms.update(loss=loss, encoding_loss=encoding)
     return loss, {k: float(v.detach()) for k, v in terms.items()}
 
 

@@ -67,6 +67,7 @@ class StepOutput(NamedTuple):
     dist: torch.distributions.Distribution
     value: torch.Tensor
     ess: torch.Tensor
+    encoding_loss: torch.Tensor | None = None  # [B] model-learning loss of the step (DVRL), else None
 
 
 class ActorCritic(nn.Module):
@@ -118,9 +119,9 @@ class ActorCritic(nn.Module):
         state = self.reset_state(state, episode_start)
         obs_code = self.obs_encoder(obs)
         act_code = self.action_encoder(state.prev_action)
-        core_state, features, ess = self.core.step(state.core, obs_code, act_code, noise)
-        return StepOutput(PolicyState(core_state, state.prev_action), self._dist(features),
-                          self.critic(features).squeeze(-1), ess)
+        core = self.core.step(state.core, obs_code, act_code, noise, obs)
+        return StepOutput(PolicyState(core.state, state.prev_action), self._dist(core.features),
+                          self.critic(core.features).squeeze(-1), core.ess, core.encoding_loss)
 
     def with_action(self, state: PolicyState, action: torch.Tensor) -> PolicyState:
         return PolicyState(state.core, self.action_encoder.as_vector(action))
@@ -166,18 +167,16 @@ class ActorCritic(nn.Module):
 
     # ----- sequences -----
     def evaluate_sequence(self, state: PolicyState, obs, actions, episode_starts, noise=None) -> dict[str, Any]:
-        """Re-run T steps from ``state``: log-probs, entropies, values, ESS ``[T, B]`` and the final state."""
-        logp, ent, values, ess = [], [], [], []
+        """Re-run T steps from ``state``: log-probs, entropies, values, ESS ``[T, B]`` (plus the encoding
+        loss when the core has one) and the final state."""
+        out_seq: dict[str, list[torch.Tensor]] = {"log_prob": [], "entropy": [], "value": [], "ess": []}
         for t in range(obs.shape[0]):
             out = self.step(state, obs[t], episode_starts[t], noise.at(t) if noise is not None else None)
-            logp.append(self.log_prob(out.dist, actions[t]))
-            ent.append(self.entropy(out.dist))
-            values.append(out.value)
-            ess.append(out.ess)
+            record_step(out_seq, self, out, actions[t])
             state = self.with_action(out.state, actions[t])
-        stack = torch.stack
-        return {"log_prob": stack(logp), "entropy": stack(ent), "value": stack(values), "ess": stack(ess),
-                "state": state}
+        result: dict[str, Any] = {k: torch.stack(v) for k, v in out_seq.items()}
+        result["state"] = state
+        return result
 
     # ----- internals -----
     def _dist(self, features: torch.Tensor):
@@ -197,6 +196,16 @@ class ActorCritic(nn.Module):
     @property
     def _dtype(self) -> torch.dtype:
         return self.critic[-1].weight.dtype
+
+
+def record_step(out_seq: dict[str, list[torch.Tensor]], model: ActorCritic, out: StepOutput, action) -> None:
+    """Append one step's loss inputs (log-prob of ``action``, entropy, value, ESS, encoding loss)."""
+    out_seq.setdefault("log_prob", []).append(model.log_prob(out.dist, action))
+    out_seq.setdefault("entropy", []).append(model.entropy(out.dist))
+    out_seq.setdefault("value", []).append(out.value)
+    out_seq.setdefault("ess", []).append(out.ess)
+    if out.encoding_loss is not None:
+        out_seq.setdefault("encoding_loss", []).append(out.encoding_loss)
 
 
 def _head(in_size: int, hidden: int, out: int, gain: float) -> nn.Sequential:

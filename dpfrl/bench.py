@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dpfrl.actor_critic import record_step
 from dpfrl.config import apply_overrides
 from dpfrl.presets import resolve
 
@@ -52,7 +53,7 @@ def _policy_only(trainer, seconds: float) -> float:
     a, model = trainer.config.algo, trainer.model
 
     def act_and_update():
-        graph = {"log_prob": [], "entropy": [], "value": []}
+        graph: dict = {}
         with torch.set_grad_enabled(trainer.fused_a2c):
             state = rollout.start_state
             for t in range(a.num_steps):
@@ -60,9 +61,7 @@ def _policy_only(trainer, seconds: float) -> float:
                 out = model.step(state, rollout.obs[t], rollout.episode_starts[t], noise)
                 with torch.no_grad():
                     action = model.sample(out.dist, False, trainer.generator)
-                graph["log_prob"].append(model.log_prob(out.dist, rollout.actions[t]))
-                graph["entropy"].append(model.entropy(out.dist))
-                graph["value"].append(out.value)
+                record_step(graph, model, out, rollout.actions[t])
                 state = model.with_action(out.state, action)
         if trainer.fused_a2c:
             rollout.graph = {k: torch.stack(v) for k, v in graph.items()}

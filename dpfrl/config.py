@@ -66,6 +66,8 @@ class AlgoConfig:
     """lambda_V, weight of the value loss."""
     entropy_coef: float = 0.01
     """lambda_H, weight of the entropy bonus."""
+    encoding_loss_coef: float = 0.1
+    """lambda_E, weight of a model's encoding loss (DVRL's ELBO term; paper 0.1); unused by other models."""
     reward_scale: float = 1.0
     """Multiplies training rewards before returns (1 = paper). Scores always use the env's own returns."""
     bptt_steps: int = 5

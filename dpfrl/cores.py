@@ -1,7 +1,9 @@
 """Memory cores: what turns encoded observations and actions into policy features, with explicit state.
 
 A core has ``initial_state(B)``, ``reset(state, mask)``, ``draw_noise(B, like, generator)`` and
-``step(state, obs_code, action_code, noise) -> (state, features, ess)``. The three cores are
+``step(state, obs_code, action_code, noise, obs) -> CoreOutput(state, features, ess, encoding_loss)``;
+``obs`` is the raw observation (generative models score it), ``encoding_loss [B]`` is a model-learning
+loss of the step (DVRL's negative ELBO term) or None. The three cores are
 configurations of the same policy: the DPFRL particle filter (state: ``ParticleBelief``), the GRU
 baseline (state: ``[B, H]``) and a memoryless feed-forward policy (state: an empty ``[B, 0]`` tensor).
 """
@@ -9,7 +11,7 @@ baseline (state: ``[B, H]``) and a memoryless feed-forward policy (state: an emp
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -17,7 +19,14 @@ from torch import nn
 from dpfrl.belief import ParticleBelief, reset_belief
 from dpfrl.particle_filter import BeliefConfig, ParticleFilter, StepNoise
 
-__all__ = ["Core", "FeedForwardCore", "GRUCore", "ParticleCore", "select_envs", "state_to_tensors", "tensors_to_state"]
+__all__ = ["Core", "CoreOutput", "FeedForwardCore", "GRUCore", "ParticleCore", "select_envs", "state_to_tensors", "tensors_to_state"]
+
+
+class CoreOutput(NamedTuple):
+    state: Any
+    features: torch.Tensor
+    ess: torch.Tensor
+    encoding_loss: torch.Tensor | None = None
 
 
 class Core(nn.Module):
@@ -45,9 +54,9 @@ class ParticleCore(Core):
     def draw_noise(self, num_envs, like, generator):
         return self.filter.draw_noise(num_envs, like, generator)
 
-    def step(self, state, obs_code, action_code, noise):
+    def step(self, state, obs_code, action_code, noise, obs=None) -> CoreOutput:
         belief, features = self.filter.step(state, obs_code, action_code, noise=noise)
-        return belief, features, belief.effective_sample_size()
+        return CoreOutput(belief, features, belief.effective_sample_size())
 
 
 class GRUCore(Core):
@@ -65,9 +74,9 @@ class GRUCore(Core):
     def reset(self, state: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         return state * (~mask.to(torch.bool)).to(state.dtype)[:, None]
 
-    def step(self, state, obs_code, action_code, noise):
+    def step(self, state, obs_code, action_code, noise, obs=None) -> CoreOutput:
         h = self.cell(torch.cat([obs_code, action_code], dim=-1), state)
-        return h, h, torch.ones(h.shape[0], device=h.device, dtype=h.dtype)
+        return CoreOutput(h, h, torch.ones(h.shape[0], device=h.device, dtype=h.dtype))
 
 
 class FeedForwardCore(Core):
@@ -86,8 +95,8 @@ class FeedForwardCore(Core):
     def reset(self, state, mask):
         return state
 
-    def step(self, state, obs_code, action_code, noise):
-        return state, obs_code, torch.ones(obs_code.shape[0], device=obs_code.device, dtype=obs_code.dtype)
+    def step(self, state, obs_code, action_code, noise, obs=None) -> CoreOutput:
+        return CoreOutput(state, obs_code, torch.ones(obs_code.shape[0], device=obs_code.device, dtype=obs_code.dtype))
 
 
 def select_envs(state: Any, index) -> Any:

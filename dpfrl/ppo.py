@@ -53,7 +53,11 @@ def _minibatch_loss(model, r: Rollout, envs, advantages, returns, mask, cfg: Alg
     value_loss = masked_mean((returns[:, envs] - out["value"]).pow(2), m)
     entropy = masked_mean(out["entropy"], m)
     loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy
+    extra = {}
+    if "encoding_loss" in out:
+        extra["encoding_loss"] = masked_mean(out["encoding_loss"], m)
+        loss = loss + cfg.encoding_loss_coef * extra["encoding_loss"]
     clip_frac = masked_mean(((ratio - 1).abs() > cfg.clip_range).to(adv.dtype), m)
     terms = {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
-             "clip_fraction": clip_frac}
+             "clip_fraction": clip_frac, **extra}
     return loss, {k: float(v.detach()) for k, v in terms.items()}

@@ -31,13 +31,14 @@ def _mountain_hike(noise_length: int) -> TrainConfig:
 
 
 def _cue_memory() -> TrainConfig:
+    """A memory task (dpfrl.envs.cue_memory): a memoryless policy scores 0, one that remembers scores 1."""
     belief = BeliefConfig(hidden_size=32, num_particles=8, alpha=0.5, num_mgf_features=16)
     return TrainConfig(
-        env=EnvConfig("cue-memory", {"delay": 4}),
+        env=EnvConfig("cue-memory", {"delay": 2}),
         model=ModelConfig(hidden_size=32, action_encoding=8, obs_hidden=(32, 32), belief=belief),
-        algo=AlgoConfig(name="a2c", num_envs=16, num_steps=6, bptt_steps=6, lr=1e-3, optimizer="adam",
-                        gamma=0.99),
-        total_steps=60_000, log_interval=4_800, checkpoint_interval=60_000,
+        algo=AlgoConfig(name="ppo", num_envs=16, num_steps=32, lr=3e-3, optimizer="adam", num_epochs=4,
+                        num_minibatches=4),
+        total_steps=12_288, log_interval=2_048, checkpoint_interval=12_288,
     )
 
 

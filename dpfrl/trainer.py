@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from dpfrl.a2c import a2c_loss, apply_gradients
-from dpfrl.actor_critic import ActorCritic
+from dpfrl.actor_critic import ActorCritic, record_step
 from dpfrl.checkpoint import save_checkpoint
 from dpfrl.config import TrainConfig
 from dpfrl.cores import detach_state, state_to_tensors, tensors_to_state
@@ -98,7 +98,7 @@ class Trainer:
     def collect(self) -> Rollout:
         """Run ``num_steps`` steps of every env with the current policy."""
         builder = RolloutBuilder(self.state, self.prev_done)
-        graph: dict[str, list[torch.Tensor]] = {"log_prob": [], "entropy": [], "value": []}
+        graph: dict[str, list[torch.Tensor]] = {}
         with torch.set_grad_enabled(self.fused_a2c):
             for _ in range(self.config.algo.num_steps):
                 self._collect_step(builder, graph)
@@ -116,9 +116,7 @@ class Trainer:
             action = self.model.sample(out.dist, False, self.generator)
         log_prob = self.model.log_prob(out.dist, action)
         if self.fused_a2c:
-            graph["log_prob"].append(log_prob)
-            graph["entropy"].append(self.model.entropy(out.dist))
-            graph["value"].append(out.value)
+            record_step(graph, self.model, out, action)
         obs, reward, terminated, truncated, info = self.env.step(self.model.env_action(action))
         self.stats.add(info)
         builder.add(noise, obs=self.obs, actions=action, episode_starts=self.episode_start,
