@@ -157,8 +157,10 @@ def _run(config: TrainConfig, run_dir: Path, resume: dict[str, Any] | None, prog
                   f"{run_dir}/checkpoints/last.pt", file=sys.stderr)
             return 1
         raise
+    summary_path = Path(run_dir) / "summary.json"
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")  # written before anything that may fail
     summary.update(_finish(config, run_dir, summary, preset))
-    (Path(run_dir) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     if summary["status"] == "interrupted":
         print(f"interrupted at step {summary['step']}; checkpoint written; continue with: dpfrl train --resume {run_dir}")
     else:
