@@ -17,12 +17,13 @@ from torch import nn
 from torch.distributions import Categorical, Normal
 
 from dpfrl.cores import FeedForwardCore, GRUCore, ParticleCore, replace_hidden
+from dpfrl.dvrl import DVRLConfig, DVRLCore
 from dpfrl.encoders import ActionEncoder, make_obs_encoder
 from dpfrl.particle_filter import BeliefConfig, StepNoise
 
 __all__ = ["MODEL_KINDS", "ActorCritic", "ModelConfig", "PolicyState", "StepOutput"]
 
-MODEL_KINDS = ("dpfrl", "gru", "ff")
+MODEL_KINDS = ("dpfrl", "gru", "ff", "dvrl")
 
 
 @dataclass(frozen=True)
@@ -30,7 +31,8 @@ class ModelConfig:
     """Policy architecture (defaults: the paper's Atari sizes)."""
 
     kind: str = "dpfrl"
-    """'dpfrl' (particle-filter belief), 'gru' (GRU policy baseline) or 'ff' (memoryless, for tests)."""
+    """'dpfrl' (particle-filter belief; its ablations are BeliefConfig settings), 'gru' (GRU policy baseline),
+    'ff' (memoryless, for tests) or 'dvrl' (Igl et al. 2018). ``dpfrl models`` lists the named configurations."""
     hidden_size: int = 256
     """H: particle size (DPFRL) or GRU state size (paper: 128 Mountain Hike, 256 Atari/navigation)."""
     obs_hidden: tuple[int, ...] = (64, 64)
@@ -46,6 +48,8 @@ class ModelConfig:
     env sees it (an option beyond the paper, whose policy acts in raw units; see docs)."""
     belief: BeliefConfig = field(default_factory=BeliefConfig)
     """The particle-filter belief (DPFRL only); its hidden_size is taken from ``hidden_size``."""
+    dvrl: DVRLConfig = field(default_factory=DVRLConfig)
+    """DVRL's own settings (DVRL only): K, the latent size, resampling."""
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -79,8 +83,12 @@ class ActorCritic(nn.Module):
         self.obs_encoder = make_obs_encoder(obs_space, config.obs_hidden)
         self.action_encoder = ActionEncoder(action_space, config.action_encoding)
         obs_size, act_size = self.obs_encoder.output_size, config.action_encoding
+        obs_shape, decoder_hidden = tuple(obs_space.shape), tuple(reversed(config.obs_hidden))
         if config.kind == "dpfrl":
-            self.core = ParticleCore(replace_hidden(config.belief, config.hidden_size), obs_size, act_size)
+            self.core = ParticleCore(replace_hidden(config.belief, config.hidden_size), obs_size, act_size,
+                                     obs_shape=obs_shape, decoder_hidden=decoder_hidden)
+        elif config.kind == "dvrl":
+            self.core = DVRLCore(config.dvrl, config.hidden_size, obs_size, act_size, obs_shape, decoder_hidden)
         elif config.kind == "gru":
             self.core = GRUCore(config.hidden_size, obs_size, act_size)
         else:

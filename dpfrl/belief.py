@@ -27,6 +27,7 @@ __all__ = [
     "normalise_log_weights",
     "reset_belief",
     "soft_resample",
+    "systematic_resample",
 ]
 
 
@@ -180,6 +181,29 @@ def multinomial_from_uniforms(probs: torch.Tensor, uniforms: torch.Tensor) -> to
     cdf = cdf / cdf[:, -1:]
     index = torch.searchsorted(cdf, uniforms.contiguous(), right=True)
     return index.clamp_(max=probs.shape[-1] - 1)
+
+
+def systematic_resample(log_weights: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
+    """Systematic resampling: ancestor indices ``[B, K]`` for log-weights ``[B, K]`` (normalised or not).
+
+    One offset ``u ~ U(0, 1)`` per env (``uniforms [B]``) places K evenly spaced points ``(u + j) / K`` on
+    the weights' CDF; draw j takes the index whose cumulative weight first exceeds point j. Index i is then
+    drawn either floor(K w_i) or ceil(K w_i) times, and the indices come out sorted. Not differentiable
+    (DVRL resamples this way and resets the weights to uniform). Storing ``uniforms`` makes a recomputation
+    exact.
+    """
+    if log_weights.dim() != 2:
+        raise ValueError(f"log_weights: expected shape [B, K], got {tuple(log_weights.shape)}")
+    b, k = log_weights.shape
+    if uniforms.shape != (b,):
+        raise ValueError(f"uniforms: expected shape [B] = ({b},), got {tuple(uniforms.shape)}")
+    probs = torch.softmax(log_weights.detach().to(torch.float64), dim=-1)
+    cdf = torch.cumsum(probs, dim=-1)
+    cdf = cdf / cdf[:, -1:]
+    steps = torch.arange(k, device=log_weights.device, dtype=torch.float64)
+    points = (uniforms.detach().to(torch.float64)[:, None] + steps[None, :]) / k
+    index = torch.searchsorted(cdf, points.contiguous(), right=True)
+    return index.clamp_(max=k - 1)
 
 
 def _log_proposal(log_weights: torch.Tensor, alpha: float) -> torch.Tensor:

@@ -95,7 +95,7 @@ def bench_model(preset: str, kind: str, seconds: float, overrides: list[str]) ->
         "config": {"num_envs": config.algo.num_envs, "num_steps": config.algo.num_steps,
                    "bptt_steps": config.algo.bptt_steps, "algo": config.algo.name,
                    "hidden_size": config.model.hidden_size,
-                   "num_particles": config.model.belief.num_particles if kind == "dpfrl" else None},
+                   "num_particles": _num_particles(config)},
     }
 
 
@@ -110,3 +110,11 @@ def run_bench(preset: str, models: list[str], seconds: float, overrides: list[st
         "results": results,
     }
 
+
+
+def _num_particles(config) -> int | None:
+    if config.model.kind == "dpfrl":
+        return config.model.belief.num_particles
+    if config.model.kind == "dvrl":
+        return config.model.dvrl.num_particles
+    return None

@@ -1,8 +1,8 @@
-"""The ``dpfrl`` command line: train, eval, bench, demo, presets.
+"""The ``dpfrl`` command line: train, eval, bench, demo, presets, models.
 
-Bad input (unknown preset/model/algorithm/key, invalid numbers, an existing run directory, a missing,
-truncated or foreign checkpoint, a checkpoint whose config differs from the flags) prints one line and
-exits with code 2, writing nothing.
+Bad input (unknown preset/model/algorithm/key, invalid numbers, an option the chosen model does not use,
+an existing run directory, a missing, truncated or foreign checkpoint, a checkpoint whose config differs
+from the flags) prints one line and exits with code 2, writing nothing.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train a policy from a preset", description="Train a policy from a preset.")
     t.add_argument("--preset", help=f"one of: {', '.join(preset_names())}")
-    t.add_argument("--model", help="policy kind: dpfrl, gru or ff (memoryless)")
+    t.add_argument("--model", help="a named model, baseline or ablation (see `dpfrl models`; default: the preset's dpfrl)")
     t.add_argument("--algo", help="a2c (paper) or ppo")
     t.add_argument("--total-steps", type=int, help="agent steps summed over envs")
     t.add_argument("--seed", type=int, help="random seed (default 0)")
@@ -81,16 +81,30 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("presets", help="list presets")
     p.set_defaults(func=lambda args: print("\n".join(preset_names())))
+
+    m = sub.add_parser("models", help="list the models (--model NAME)", description="The models, baselines and ablations.")
+    m.set_defaults(func=cmd_models)
     return parser
 
 
+def cmd_models(args) -> int:
+    from dpfrl.models import MODELS
+
+    width = max(len(name) for name in MODELS)
+    print("\n".join(f"{name:<{width}}  {entry.description}" for name, entry in MODELS.items()))
+    return 0
+
+
 # ----- train -----
-def resolve_train_config(args) -> TrainConfig:
+def resolve_train_config(args, check_options: bool = True) -> TrainConfig:
+    """The preset, ``--algo``, ``--model`` and the overrides; ``check_options`` refuses an override of a model
+    option the chosen model does not use (:func:`dpfrl.models.check_options`)."""
+    from dpfrl.models import check_options as check_model_options
     from dpfrl.presets import resolve
 
     if args.preset is None:
         raise ConfigError("--preset is required (see `dpfrl presets`), or --resume DIR")
-    config = resolve(args.preset, args.model, args.algo)
+    base = resolve(args.preset, args.model, args.algo)
     flags = []
     if args.total_steps is not None:
         flags.append(f"total_steps={args.total_steps}")
@@ -98,7 +112,10 @@ def resolve_train_config(args) -> TrainConfig:
         flags.append(f"seed={args.seed}")
     if args.device is not None:
         flags.append(f"device={json.dumps(args.device)}")
-    return apply_overrides(config, flags + list(args.overrides))
+    config = apply_overrides(base, flags + list(args.overrides))
+    if check_options:
+        check_model_options(base.model, config.model)
+    return config
 
 
 def cmd_train(args) -> int:
@@ -108,7 +125,8 @@ def cmd_train(args) -> int:
     if args.print_config:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
-    run_dir = args.run_dir or Path("runs") / f"{args.preset}-{config.model.kind}-{config.algo.name}-s{config.seed}"
+    model = args.model or config.model.kind
+    run_dir = args.run_dir or Path("runs") / f"{args.preset}-{model}-{config.algo.name}-s{config.seed}"
     _check_run_dir(run_dir, args.overwrite)
     return _run(config, run_dir, None, not args.no_progress, args.preset, overwrite=args.overwrite)
 
@@ -128,7 +146,7 @@ def _resume(args) -> int:
     if args.total_steps is not None:
         config = apply_overrides(saved, [f"total_steps={args.total_steps}"])
     if args.preset is not None or args.model or args.algo or args.overrides:
-        wanted = resolve_train_config(args)
+        wanted = resolve_train_config(args, check_options=False)  # a mismatch is reported as such below
         for part in ("env", "model", "algo"):
             if getattr(wanted, part) != getattr(saved, part):
                 raise ConfigError(f"checkpoint {args.resume}: its {part} config differs from the flags; "

@@ -3,9 +3,14 @@
 A core has ``initial_state(B)``, ``reset(state, mask)``, ``draw_noise(B, like, generator)`` and
 ``step(state, obs_code, action_code, noise, obs) -> CoreOutput(state, features, ess, encoding_loss)``;
 ``obs`` is the raw observation (generative models score it), ``encoding_loss [B]`` is a model-learning
-loss of the step (DVRL's negative ELBO term) or None. The three cores are
-configurations of the same policy: the DPFRL particle filter (state: ``ParticleBelief``), the GRU
-baseline (state: ``[B, H]``) and a memoryless feed-forward policy (state: an empty ``[B, 0]`` tensor).
+loss of the step (DVRL's negative ELBO term) or None. The cores are configurations of the same
+policy: the DPFRL particle filter (state: ``ParticleBelief``), the GRU baseline (state: ``[B, H]``), a
+memoryless feed-forward policy (state: an empty ``[B, 0]`` tensor) and DVRL (:mod:`dpfrl.dvrl`, state: a
+``ParticleBelief`` of its deterministic states h).
+
+``draw_noise`` returns the random numbers one step consumes, or None; every core that draws any returns a
+:class:`~dpfrl.particle_filter.StepNoise` (``.at(t)``, ``.index_envs(idx)``), which is how rollouts and
+checkpoints store noise.
 """
 
 from __future__ import annotations
@@ -40,9 +45,10 @@ class Core(nn.Module):
 class ParticleCore(Core):
     """The DPFRL belief (paper Algorithm 1) as a policy core."""
 
-    def __init__(self, config: BeliefConfig, obs_size: int, action_size: int):
+    def __init__(self, config: BeliefConfig, obs_size: int, action_size: int,
+                 obs_shape: tuple[int, ...] | None = None, decoder_hidden: tuple[int, ...] = (64, 64)):
         super().__init__()
-        self.filter = ParticleFilter(config, obs_size, action_size)
+        self.filter = ParticleFilter(config, obs_size, action_size, obs_shape=obs_shape, decoder_hidden=decoder_hidden)
         self.feature_size = self.filter.feature_size
 
     def initial_state(self, num_envs: int) -> ParticleBelief:
@@ -55,7 +61,7 @@ class ParticleCore(Core):
         return self.filter.draw_noise(num_envs, like, generator)
 
     def step(self, state, obs_code, action_code, noise, obs=None) -> CoreOutput:
-        belief, features = self.filter.step(state, obs_code, action_code, noise=noise)
+        belief, features = self.filter.step(state, obs_code, action_code, noise=noise, obs=obs)
         return CoreOutput(belief, features, belief.effective_sample_size())
 
 

@@ -3,9 +3,12 @@
 ``ParticleFilter.step(belief, obs_code, action_code) -> (belief, features)`` runs, in the order of
 Algorithm 1: transition update h_t^i ~ f_trans(h_{t-1}^i, [enc(o_t), enc(a_{t-1})]); observation update
 w_t^i ∝ f_obs(h_t^i, enc(o_t)) w_{t-1}^i (in log space); soft-resampling; then the belief summary
-(mean + MGF features by default). ``unroll`` runs the same step over a sequence, resetting the belief of
-the envs whose episode starts at a step *before* that step's update, so a step-by-step loop and one
-``unroll`` call give identical results given the same generator state.
+(mean + MGF features by default). With ``compatibility="generative"`` (the DPFRL-generative ablation) the
+observation update uses log p(o_t | h_t^i) of the raw observation ``obs`` instead of f_obs.
+
+``unroll`` runs the same step over a sequence, resetting the belief of the envs whose episode starts at a
+step *before* that step's update, so a step-by-step loop and one ``unroll`` call give identical results
+given the same generator state.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from dpfrl.belief import (
     reset_belief,
     soft_resample,
 )
-from dpfrl.compatibility import CompatibilityFunction
+from dpfrl.compatibility import COMPATIBILITIES, make_compatibility
 from dpfrl.summary import BeliefSummary
 from dpfrl.transition import make_transition
 
@@ -35,7 +38,9 @@ class StepNoise(NamedTuple):
     """The random numbers one belief step consumes: transition N(0,1) ``[B,K,H]``, resampling U(0,1) ``[B,K]``.
 
     Stored in rollouts so that re-running a window for the gradient reproduces the acting belief exactly.
-    Sequences stack a leading time axis.
+    Sequences stack a leading time axis. Other cores reuse the two slots for their own draws (DVRL: the
+    reparameterisation N(0,1) of z ``[B,K,Z]``, and ``uniforms[:, 0]`` as the systematic-resampling offset),
+    so rollouts and checkpoints store every core's noise the same way.
     """
 
     transition: torch.Tensor
@@ -69,6 +74,9 @@ class BeliefConfig:
     """Soft-resampling trade-off: q = alpha*w + (1-alpha)/K (paper: 0.9 Mountain Hike, 0.5 Atari)."""
     fobs_input: str = "obs"
     """Input of f_obs besides h: 'obs' = enc(o_t) (paper) or 'obs_action' = [enc(o_t), enc(a)] (later code)."""
+    compatibility: str = "discriminative"
+    """Observation update: 'discriminative' f_obs (paper) or 'generative' log p(o | h) with a pixel-wise
+    (feature-wise) Gaussian decoded from h (the DPFRL-generative ablation; trained by the RL loss only)."""
     summary: str = "mgf"
     """Belief summary: 'mgf' (mean + MGF, paper), 'mean' (DPFRL-mean), 'gru' (DPFRL-GRUmerge)."""
     num_mgf_features: int = 256
@@ -89,7 +97,8 @@ class BeliefConfig:
             raise ValueError(f"hidden_size: expected >= 1, got {self.hidden_size}")
         check_alpha(self.alpha)
         choices = {"cell": ("pfgru", "pflstm"), "activation": ("tanh", "relu"), "fobs_input": ("obs", "obs_action"),
-                   "summary": ("mgf", "mean", "gru"), "mgf_activation": ("exp", "relu"), "mgf_output": ("log", "value")}
+                   "summary": ("mgf", "mean", "gru"), "mgf_activation": ("exp", "relu"), "mgf_output": ("log", "value"),
+                   "compatibility": COMPATIBILITIES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {', '.join(allowed)}, got {getattr(self, name)!r}")
@@ -100,9 +109,14 @@ class BeliefConfig:
 
 
 class ParticleFilter(nn.Module):
-    """f_trans + f_obs + soft-resampling + summary, batched over envs and particles."""
+    """f_trans + f_obs + soft-resampling + summary, batched over envs and particles.
 
-    def __init__(self, config: BeliefConfig, obs_size: int, action_size: int):
+    ``obs_shape`` (the raw observation's shape) and ``decoder_hidden`` (the vector decoder's layers) are used
+    by the generative observation model only.
+    """
+
+    def __init__(self, config: BeliefConfig, obs_size: int, action_size: int,
+                 obs_shape: tuple[int, ...] | None = None, decoder_hidden: tuple[int, ...] = (64, 64)):
         super().__init__()
         self.config = config
         self.obs_size, self.action_size = obs_size, action_size
@@ -110,7 +124,8 @@ class ParticleFilter(nn.Module):
             config.cell, obs_size + action_size, config.hidden_size, config.min_std, config.activation
         )
         fobs_size = obs_size + (action_size if config.fobs_input == "obs_action" else 0)
-        self.compatibility = CompatibilityFunction(config.hidden_size, fobs_size)
+        self.compatibility = make_compatibility(config.compatibility, config.hidden_size, fobs_size,
+                                                obs_shape=obs_shape, decoder_hidden=decoder_hidden)
         self.summary = BeliefSummary(
             config.summary,
             config.hidden_size,
@@ -148,10 +163,12 @@ class ParticleFilter(nn.Module):
         action_code: torch.Tensor,
         generator: torch.Generator | None = None,
         noise: StepNoise | None = None,
+        obs: torch.Tensor | None = None,
     ) -> tuple[ParticleBelief, torch.Tensor]:
         """One update b_{t-1} -> b_t with ``obs_code [B, Do]`` and ``action_code [B, Da]``.
 
-        Random numbers come from ``noise`` when given, else they are drawn from ``generator``.
+        Random numbers come from ``noise`` when given, else they are drawn from ``generator``. ``obs`` is the
+        raw observation ``[B, *obs_shape]`` (needed by the generative observation model only).
         """
         self._check_inputs(belief, obs_code, action_code)
         if noise is None:
@@ -160,7 +177,7 @@ class ParticleFilter(nn.Module):
         particles = self.transition(belief.particles, x, noise=noise.transition)
         fobs_x = x if self.config.fobs_input == "obs_action" else obs_code
         belief = self.compatibility(
-            ParticleBelief(particles, belief.log_weights), self.transition.hidden(particles), fobs_x
+            ParticleBelief(particles, belief.log_weights), self.transition.hidden(particles), fobs_x, obs
         )
         if self.config.resample:
             belief = soft_resample(belief, self.config.alpha, uniforms=noise.uniforms)
@@ -175,11 +192,13 @@ class ParticleFilter(nn.Module):
         episode_starts: torch.Tensor,
         generator: torch.Generator | None = None,
         noise: StepNoise | None = None,
+        obs: torch.Tensor | None = None,
     ) -> tuple[ParticleBelief, torch.Tensor, torch.Tensor]:
         """Run T steps; returns (final belief, features [T,B,F], log-weights [T,B,K]).
 
         ``episode_starts [T, B]`` resets the belief of those envs before step t's update; ``noise`` is an
-        optional stored ``StepNoise`` sequence ``[T, ...]`` to replay.
+        optional stored ``StepNoise`` sequence ``[T, ...]`` to replay; ``obs [T, B, ...]`` the raw
+        observations (generative observation model only).
         """
         if obs_codes.dim() != 3 or episode_starts.shape != obs_codes.shape[:2]:
             raise ValueError(
@@ -190,7 +209,8 @@ class ParticleFilter(nn.Module):
         for t in range(obs_codes.shape[0]):
             belief = reset_belief(belief, episode_starts[t])
             step_noise = noise.at(t) if noise is not None else None
-            belief, feat = self.step(belief, obs_codes[t], action_codes[t], generator, step_noise)
+            belief, feat = self.step(belief, obs_codes[t], action_codes[t], generator, step_noise,
+                                     obs[t] if obs is not None else None)
             features.append(feat)
             log_weights.append(belief.log_weights)
         return belief, torch.stack(features), torch.stack(log_weights)

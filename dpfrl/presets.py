@@ -1,8 +1,9 @@
 """Named configurations for the paper's experiments (and the small tasks the tests use).
 
-A preset is a full ``TrainConfig``; ``--model`` and ``--algo`` then switch the policy kind and the
-algorithm (``ALGO_DEFAULTS`` gives PPO its usual rollout and optimiser settings), and ``--set`` overrides
-any field.
+A preset is a full ``TrainConfig``; ``--algo`` then switches the algorithm (``ALGO_DEFAULTS`` gives PPO
+its usual rollout and optimiser settings), ``--model`` applies a named model of :mod:`dpfrl.models`
+(baselines and ablations, with their own algorithm settings such as DVRL's A2C learning rate), and
+``--set`` overrides any field.
 """
 
 from __future__ import annotations
@@ -10,8 +11,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-from dpfrl.actor_critic import MODEL_KINDS, ModelConfig
+from dpfrl.actor_critic import ModelConfig
 from dpfrl.config import AlgoConfig, ConfigError, EnvConfig, TrainConfig
+from dpfrl.models import apply_model, get_model
 from dpfrl.particle_filter import BeliefConfig
 
 __all__ = ["ALGO_DEFAULTS", "ATARI_GAMES", "PRESETS", "REFERENCES", "get_preset", "preset_names", "resolve"]
@@ -116,17 +118,22 @@ def _check_atari_game(preset: str, game: str) -> str:
 
 
 def resolve(preset: str, model: str | None = None, algo: str | None = None) -> TrainConfig:
-    """The preset with the policy kind and algorithm switched (before any --set overrides)."""
+    """The preset with the algorithm switched, then the named model applied (before any --set overrides).
+
+    ``model`` is a name of :data:`dpfrl.models.MODELS` (``dpfrl models``); its algorithm settings apply to the
+    algorithm the run ends up with. After overrides, call :func:`dpfrl.models.check_options` with the
+    model config returned here and the overridden one (the CLI does).
+    """
     config = get_preset(preset)
     if model is not None:
-        if model not in MODEL_KINDS:
-            raise ConfigError(f"unknown model {model!r}; known models: {', '.join(MODEL_KINDS)}")
-        config = dataclasses.replace(config, model=dataclasses.replace(config.model, kind=model))
+        get_model(model)  # an unknown name fails before the algorithm is looked at
     if algo is not None and algo != config.algo.name:
         if algo not in ALGO_DEFAULTS:
             raise ConfigError(f"unknown algorithm {algo!r}; known: {', '.join(ALGO_DEFAULTS)}")
         fields = {**ALGO_DEFAULTS[algo], "name": algo}
         config = dataclasses.replace(config, algo=dataclasses.replace(config.algo, **fields))
+    if model is not None:
+        config = apply_model(config, model)
     return config
 
 

@@ -11,7 +11,9 @@
   particle slots is a quirk not copied).
 * ``mean`` (ablation DPFRL-mean): the mean particle only.
 * ``gru`` (ablation DPFRL-GRUmerge, and DVRL): a single-layer GRU run over the K particles as a sequence of
-  ``[h_i, w_i]``; its final hidden state (size H) is the summary.
+  ``[h_i, w_i]`` (normalised weights); its final hidden state (size H) is the summary. ``input_size`` sets
+  the per-particle vector's size when it is not H: DVRL's particles give ``[h_i, enc(z_i)]`` (2H), so its
+  GRU maps 2H + 1 -> H.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ SUMMARIES = ("mgf", "mean", "gru")
 
 
 class BeliefSummary(nn.Module):
-    """``forward(hidden [B,K,H], log_weights [B,K]) -> features [B, output_size]``."""
+    """``forward(hidden [B,K,H], log_weights [B,K]) -> features [B, output_size]`` (``gru``: hidden
+    ``[B, K, input_size]``)."""
 
     def __init__(
         self,
@@ -36,6 +39,7 @@ class BeliefSummary(nn.Module):
         mgf_output: str = "log",
         mgf_batchnorm: bool = False,
         max_log_mgf: float = 30.0,
+        input_size: int | None = None,
     ):
         super().__init__()
         _check_choice("summary", kind, SUMMARIES)
@@ -43,7 +47,10 @@ class BeliefSummary(nn.Module):
         _check_choice("mgf_output", mgf_output, ("log", "value"))
         if kind == "mgf" and num_features < 1:
             raise ValueError(f"num_mgf_features: expected >= 1, got {num_features}")
+        if input_size is not None and input_size != hidden_size and kind != "gru":
+            raise ValueError(f"input_size: summary {kind!r} reads particles of size hidden_size={hidden_size}, got {input_size}")
         self.kind, self.hidden_size = kind, hidden_size
+        self.input_size = hidden_size if input_size is None else input_size
         self.mgf_activation, self.mgf_output, self.max_log_mgf = mgf_activation, mgf_output, max_log_mgf
         self.num_features = num_features if kind == "mgf" else 0
         if kind == "mgf":
@@ -51,7 +58,7 @@ class BeliefSummary(nn.Module):
             use_bn = mgf_batchnorm and mgf_activation == "relu"
             self.norm = nn.BatchNorm1d(num_features) if use_bn else nn.Identity()
         elif kind == "gru":
-            self.gru = nn.GRU(hidden_size + 1, hidden_size, batch_first=True)
+            self.gru = nn.GRU(self.input_size + 1, hidden_size, batch_first=True)
 
     @property
     def output_size(self) -> int:
