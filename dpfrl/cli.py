@@ -43,6 +43,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--model", help="a named model, baseline or ablation (see `dpfrl models`; default: the preset's dpfrl)")
     t.add_argument("--algo", help="a2c (paper) or ppo")
     t.add_argument("--total-steps", type=int, help="agent steps summed over envs")
+    t.add_argument("--budget-scale", type=float, metavar="X", help="the preset's total_steps, log and checkpoint intervals times X")
     t.add_argument("--seed", type=int, help="random seed (default 0)")
     t.add_argument("--device", help="cpu, cuda or cuda:N")
     t.add_argument("--run-dir", type=Path, help="run directory (default runs/<preset>-<model>-<algo>-s<seed>)")
@@ -79,6 +80,10 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--overwrite", action="store_true", default=True, help=argparse.SUPPRESS)
     d.set_defaults(func=cmd_demo)
 
+    from dpfrl import report, sweep, visualize
+    for module in (sweep, report, visualize):
+        module.add_parser(sub)
+
     p = sub.add_parser("presets", help="list presets")
     p.set_defaults(func=lambda args: print("\n".join(preset_names())))
 
@@ -105,7 +110,9 @@ def resolve_train_config(args, check_options: bool = True) -> TrainConfig:
     if args.preset is None:
         raise ConfigError("--preset is required (see `dpfrl presets`), or --resume DIR")
     base = resolve(args.preset, args.model, args.algo)
-    flags = []
+    from dpfrl.sweep import budget_overrides
+
+    flags = budget_overrides(args.preset, args.model, args.algo, getattr(args, "budget_scale", None), args.total_steps)
     if args.total_steps is not None:
         flags.append(f"total_steps={args.total_steps}")
     if args.seed is not None:
