@@ -160,7 +160,15 @@ def _resume(args) -> int:
                                   f"drop the flags to resume as saved")
     if int(data["step"]) >= config.total_steps:
         raise ConfigError(f"run {args.resume} already reached {data['step']} steps; raise --total-steps to continue")
-    return _run(config, args.resume, data, not args.no_progress, None)
+    return _run(config, args.resume, data, not args.no_progress, _saved_preset(args.resume))
+
+
+def _saved_preset(run_dir: Path) -> str | None:
+    """The preset a run was started from (kept in its config.json across resumes)."""
+    try:
+        return json.loads((Path(run_dir) / "config.json").read_text()).get("preset")
+    except (OSError, ValueError):
+        return None
 
 
 def _run(config: TrainConfig, run_dir: Path, resume: dict[str, Any] | None, progress: bool, preset: str | None,

@@ -152,6 +152,7 @@ def load_run(path: Path) -> Run:
         metrics = read_metrics(path)
     except ValueError as exc:
         raise ReportError(str(exc)) from None
+    config = _normalise(config)
     summary = None
     if (path / "summary.json").exists():
         try:
@@ -159,6 +160,18 @@ def load_run(path: Path) -> Run:
         except json.JSONDecodeError:
             summary = None
     return Run(path, config, metrics, summary)
+
+
+def _normalise(config: dict[str, Any]) -> dict[str, Any]:
+    """The config as the current schema reads it (fields added since the run was made take their defaults),
+    so runs made before a new option existed group with runs that leave it at its default."""
+    from dpfrl.config import TrainConfig, config_from_dict
+
+    data = {k: v for k, v in config.items() if k != "preset"}
+    try:
+        return {"preset": config.get("preset"), **config_from_dict(TrainConfig, data).to_dict()}
+    except ValueError:
+        return config
 
 
 # ----------------------------------------------------------------------------- groups
