@@ -58,7 +58,7 @@ def a2c_loss(model: ActorCritic, window: list[Rollout], cfg: AlgoConfig,
 def apply_gradients(model, optimizer, loss: torch.Tensor, max_grad_norm: float) -> float:
     """Backward, clip the global norm, step; raise NonFiniteError (before stepping) on NaN/inf."""
     if not torch.isfinite(loss):
-        raise NonFiniteError(f"non-finite loss ({float(loss)})")
+        raise NonFiniteError(f"non-finite loss ({float(loss.detach())})")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_grad_norm)
