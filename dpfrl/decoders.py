@@ -31,6 +31,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from dpfrl.encoders import relu_mlp
+
 __all__ = [
     "BERNOULLI_EPS",
     "BernoulliDecoder",
@@ -77,12 +79,7 @@ class ImageDecoder(nn.Module):
 class _MLP(nn.Module):
     def __init__(self, input_size: int, hidden_sizes: tuple[int, ...]):
         super().__init__()
-        layers, size = [], input_size
-        for out in hidden_sizes:
-            layers += [nn.Linear(size, out), nn.ReLU()]
-            size = out
-        self.net = nn.Sequential(*layers)
-        self.output_size = size
+        self.net, self.output_size = relu_mlp(input_size, hidden_sizes)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)

@@ -15,7 +15,16 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["ActionEncoder", "AtariEncoder", "MLPEncoder", "action_size", "make_obs_encoder"]
+__all__ = ["ActionEncoder", "AtariEncoder", "MLPEncoder", "action_size", "make_obs_encoder", "relu_mlp"]
+
+
+def relu_mlp(input_size: int, hidden_sizes: tuple[int, ...]) -> tuple[nn.Sequential, int]:
+    """``Linear - ReLU`` layers of the given sizes and their output size (shared by encoders and decoders)."""
+    layers, size = [], input_size
+    for out in hidden_sizes:
+        layers += [nn.Linear(size, out), nn.ReLU()]
+        size = out
+    return nn.Sequential(*layers), size
 
 
 class MLPEncoder(nn.Module):
@@ -23,12 +32,7 @@ class MLPEncoder(nn.Module):
 
     def __init__(self, input_size: int, hidden_sizes: tuple[int, ...] = (64, 64)):
         super().__init__()
-        layers, size = [], input_size
-        for out in hidden_sizes:
-            layers += [nn.Linear(size, out), nn.ReLU()]
-            size = out
-        self.net = nn.Sequential(*layers)
-        self.output_size = size
+        self.net, self.output_size = relu_mlp(input_size, hidden_sizes)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs.flatten(1).to(self.net[0].weight.dtype))
