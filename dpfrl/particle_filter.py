@@ -65,7 +65,8 @@ class BeliefConfig:
     cell: str = "pfgru"
     """Transition cell: 'pfgru' (paper) or 'pflstm' (PF-RNNs' LSTM counterpart)."""
     activation: str = "tanh"
-    """PF-GRU candidate activation: 'tanh' (paper's GRU) or 'relu' (authors' code, without its BatchNorm)."""
+    """PF-GRU candidate activation: 'tanh' (paper's GRU) or 'relu' (authors' code, without its BatchNorm;
+    unbounded: with the paper's Mountain Hike A2C settings it diverged within 3,280 steps, docs/reproduction.md)."""
     min_std: float = 1e-3
     """Added to the learned transition std so particles cannot collapse (paper Sec. 3.1)."""
     resample: bool = True
