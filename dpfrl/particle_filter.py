@@ -68,7 +68,8 @@ class BeliefConfig:
     """PF-GRU candidate activation: 'tanh' (paper's GRU) or 'relu' (authors' code, without its BatchNorm;
     unbounded: with the paper's Mountain Hike A2C settings it diverged within 3,280 steps, docs/reproduction.md)."""
     min_std: float = 1e-3
-    """Added to the learned transition std so particles cannot collapse (paper Sec. 3.1)."""
+    """Added to the learned transition std, a noise floor (paper Sec. 3.1). It acts before the tanh, so a
+    saturated cell can still collapse the particles (measured in docs/reproduction.md)."""
     resample: bool = True
     """Soft-resample at every step (paper and code do)."""
     alpha: float = 0.5
