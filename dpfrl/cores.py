@@ -24,7 +24,8 @@ from torch import nn
 from dpfrl.belief import ParticleBelief, reset_belief
 from dpfrl.particle_filter import BeliefConfig, ParticleFilter, StepNoise
 
-__all__ = ["Core", "CoreOutput", "FeedForwardCore", "GRUCore", "ParticleCore", "select_envs", "state_to_tensors", "tensors_to_state"]
+__all__ = ["Core", "CoreOutput", "FeedForwardCore", "GRUCore", "ParticleCore", "cat_envs", "select_envs", "state_to_tensors",
+           "tensors_to_state"]
 
 
 class CoreOutput(NamedTuple):
@@ -114,6 +115,18 @@ def select_envs(state: Any, index) -> Any:
     if isinstance(state, tuple):
         return type(state)(*(select_envs(s, index) for s in state))
     raise TypeError(f"unsupported state type {type(state)}")
+
+
+def cat_envs(states: list[Any]) -> Any:
+    """The states of consecutive env groups joined on the env axis (the inverse of :func:`select_envs`)."""
+    first = states[0]
+    if isinstance(first, ParticleBelief):
+        return ParticleBelief(torch.cat([s.particles for s in states]), torch.cat([s.log_weights for s in states]))
+    if isinstance(first, torch.Tensor):
+        return torch.cat(states)
+    if isinstance(first, tuple):
+        return type(first)(*(cat_envs(list(parts)) for parts in zip(*states, strict=True)))
+    raise TypeError(f"unsupported state type {type(first)}")
 
 
 def detach_state(state: Any) -> Any:

@@ -13,6 +13,7 @@ import json
 import signal
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,8 @@ from dpfrl.a2c import a2c_loss, apply_gradients
 from dpfrl.actor_critic import ActorCritic, record_step
 from dpfrl.checkpoint import save_checkpoint
 from dpfrl.config import TrainConfig
-from dpfrl.cores import detach_state, state_to_tensors, tensors_to_state
+from dpfrl.cores import cat_envs, detach_state, select_envs, state_to_tensors, tensors_to_state
+from dpfrl.envs.atari import join_groups
 from dpfrl.envs.factory import make_vec_env
 from dpfrl.envs.state import env_state, load_env_state
 from dpfrl.logger import EpisodeStats, RunLogger
@@ -52,6 +54,21 @@ def make_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.O
     if a.optimizer == "rmsprop":
         return torch.optim.RMSprop(model.parameters(), lr=a.lr, alpha=a.rms_alpha, eps=a.eps)
     return torch.optim.Adam(model.parameters(), lr=a.lr, eps=a.eps)
+
+
+@dataclass
+class _Group:
+    """The live policy inputs of one env group during pipelined collection (``envs``: its env slice)."""
+
+    envs: slice
+    state: Any
+    obs: torch.Tensor
+    episode_start: torch.Tensor
+    prev_done: torch.Tensor
+
+    def observe(self, obs: torch.Tensor, done: torch.Tensor) -> None:
+        """The env's answer to the group's actions (NEXT_STEP autoreset, as in ``_collect_step``)."""
+        self.episode_start, self.prev_done, self.obs = self.prev_done, done, obs
 
 
 class Trainer:
@@ -95,13 +112,21 @@ class Trainer:
         a = self.config.algo
         return a.name == "a2c" and a.window_rollouts == 1
 
+    @property
+    def pipelined(self) -> bool:
+        """The env is split into groups (``env.options.env_groups``): collection overlaps them."""
+        return len(getattr(self.env, "groups", ())) > 1
+
     def collect(self) -> Rollout:
         """Run ``num_steps`` steps of every env with the current policy."""
         builder = RolloutBuilder(self.state, self.prev_done)
         graph: dict[str, list[torch.Tensor]] = {}
         with torch.set_grad_enabled(self.fused_a2c):
-            for _ in range(self.config.algo.num_steps):
-                self._collect_step(builder, graph)
+            if self.pipelined:
+                self._collect_pipelined(builder, graph)
+            else:
+                for _ in range(self.config.algo.num_steps):
+                    self._collect_step(builder, graph)
         with torch.no_grad():
             rollout = builder.build(self._bootstrap_value())
         if self.fused_a2c:
@@ -127,6 +152,57 @@ class Trainer:
         # NEXT_STEP autoreset: the step after a done returns the reset obs, so the one after that starts
         self.episode_start, self.prev_done = self.prev_done, self._tensor(terminated | truncated)
         self.obs = self._tensor(obs)
+
+    def _collect_pipelined(self, builder: RolloutBuilder, graph: dict[str, list[torch.Tensor]]) -> None:
+        """``num_steps`` steps as :meth:`_collect_step` takes them, with the env split into groups: a group's
+        games run in the C++ threads (``env.send``) while the policy computes the next group's actions, and
+        ``env.recv`` collects them. The belief noise of a step is drawn for all envs at once; each group
+        then samples its actions, in group order."""
+        groups = [_Group(sl, select_envs(self.state, sl), self.obs[sl], self.episode_start[sl], self.prev_done[sl])
+                  for sl in self.env.groups]
+        noise = self._take_noise()
+        acted = [self._act_group(g, group, noise) for g, group in enumerate(groups)]
+        for t in range(self.config.algo.num_steps):
+            more = t + 1 < self.config.algo.num_steps
+            next_noise = self._take_noise() if more else None
+            results, next_acted = [], []
+            for g, group in enumerate(groups):
+                results.append(self.env.recv(g))
+                group.observe(self._tensor(results[-1][0]), self._tensor(results[-1][2] | results[-1][3]))
+                if more:
+                    next_acted.append(self._act_group(g, group, next_noise))
+            self._record_groups(builder, graph, noise, acted, join_groups(results))
+            noise, acted = next_noise, next_acted
+        self.state = cat_envs([group.state for group in groups])
+        self.obs, self.episode_start, self.prev_done = (
+            torch.cat([getattr(group, name) for group in groups]) for name in ("obs", "episode_start", "prev_done"))
+
+    def _act_group(self, g: int, group: _Group, noise: StepNoise | None) -> dict[str, Any]:
+        """One policy step for group ``g``; its actions go to the env at once (``env.send``)."""
+        noise = None if noise is None else select_envs(noise, group.envs)
+        out = self.model.step(group.state, group.obs, group.episode_start, noise)
+        with torch.no_grad():
+            action = self.model.sample(out.dist, False, self.generator)
+        self.env.send(self.model.env_action(action), g)
+        graph: dict[str, list[torch.Tensor]] = {}
+        if self.fused_a2c:
+            record_step(graph, self.model, out, action)
+        group.state = self.model.with_action(out.state, action)
+        return {"graph": {k: v[0] for k, v in graph.items()}, "obs": group.obs, "actions": action,
+                "episode_starts": group.episode_start, "values": out.value.detach(),
+                "log_probs": self.model.log_prob(out.dist, action).detach(), "ess": out.ess.detach()}
+
+    def _record_groups(self, builder: RolloutBuilder, graph: dict[str, list[torch.Tensor]], noise: StepNoise | None,
+                       acted: list[dict[str, Any]], result: tuple) -> None:
+        """Add one step of all groups to the rollout (and the acting graph), as :meth:`_collect_step` does."""
+        _, reward, terminated, truncated, info = result
+        self.stats.add(info)
+        for key in acted[0]["graph"]:
+            graph.setdefault(key, []).append(torch.cat([a["graph"][key] for a in acted]))
+        joined = {k: torch.cat([a[k] for a in acted]) for k in acted[0] if k != "graph"}
+        builder.add(noise, **joined,
+                    rewards=self._tensor(reward * self.config.algo.reward_scale, self.model.log_std_ref.dtype),
+                    terminated=self._tensor(terminated), truncated=self._tensor(truncated))
 
     def _take_noise(self) -> StepNoise | None:
         noise = self.pending_noise if self.pending_noise is not None else self.model.draw_noise(

@@ -198,3 +198,36 @@ def test_natural_flicker_life_loss_draws_new_video():
 @pytest.mark.parametrize("game", sorted(BACKGROUND_GRAY))
 def test_detect_background_recovers_listed_values(game):
     assert abs(detect_background_value(game) - BACKGROUND_GRAY[game]) <= 1 / 255
+
+
+def test_env_groups_play_the_same_games_and_send_recv_equals_step():
+    """Split into groups, envs are seeded seed + i as before: the clean frames, rewards, dones and scores
+    of every env match one C++ env of all games; stepping group by group with send/recv equals step."""
+    kw = dict(num_envs=4, seed=3, return_clean_frame=True, natural=True)
+    one, two, piecewise = (FlickeringAtariVecEnv("Pong", **kw, env_groups=g) for g in (1, 2, 2))
+    assert two.groups == [slice(0, 2), slice(2, 4)]
+    a, b = one.reset(), two.reset()
+    piecewise.reset()
+    np.testing.assert_array_equal(a[1]["raw_frame"], b[1]["raw_frame"])
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        acts = rng.integers(0, one.single_action_space.n, 4)
+        a, b = one.step(acts), two.step(acts)
+        piecewise.send(acts[2:], 1)
+        piecewise.send(acts[:2], 0)
+        upper, lower = piecewise.recv(1), piecewise.recv(0)
+        for x, y in zip(a[1:4], b[1:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        for key in ("raw_frame", "episode_return", "episode_done", "lives", "life_lost"):
+            np.testing.assert_array_equal(a[4][key], b[4][key])
+        for i, part in enumerate((lower, upper)):
+            np.testing.assert_array_equal(part[0], b[0][2 * i: 2 * i + 2])
+            np.testing.assert_array_equal(part[1], b[1][2 * i: 2 * i + 2])
+            np.testing.assert_array_equal(part[4]["blanked"], b[4]["blanked"][2 * i: 2 * i + 2])
+    assert two.video_index.tolist() == piecewise.video_index.tolist()
+
+
+def test_env_groups_must_divide_num_envs():
+    for bad in (0, 3, 1.5, True):
+        with pytest.raises(ValueError, match="env_groups"):
+            FlickeringAtariVecEnv("Pong", num_envs=4, env_groups=bad)

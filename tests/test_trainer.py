@@ -9,8 +9,9 @@ import torch
 
 from dpfrl.a2c import NonFiniteError, apply_gradients
 from dpfrl.checkpoint import load_checkpoint
-from dpfrl.config import TrainConfig, config_from_dict
+from dpfrl.config import TrainConfig, apply_overrides, config_from_dict
 from dpfrl.evaluation import load_policy
+from dpfrl.presets import resolve
 from dpfrl.trainer import Trainer
 from tests.helpers import tiny_config
 
@@ -159,3 +160,42 @@ def test_episode_stats_keep_extra_episode_metrics_and_round_trip():
     copy = EpisodeStats(3, window=2)
     copy.load_state_dict(stats.state_dict())
     assert copy.mean_extras() == stats.mean_extras() and copy.score() == stats.score()
+
+
+@pytest.mark.parametrize("kind", ["dpfrl", "gru", "dvrl"])
+def test_pipelined_collection_equals_plain_collection(kind, tmp_path):
+    """env_groups=2 overlaps one group's emulators with the other group's policy step. Without flicker the
+    two groups play the same games as one env, so the rollouts (and the acting graph) equal the plain
+    collection's, up to float rounding of the half-size batches; the update runs on them."""
+    pytest.importorskip("ale_py")
+
+    def rollouts(groups):
+        config = apply_overrides(resolve("flickering-atari-Pong", kind), [
+            "algo.num_envs=4", "model.hidden_size=16", "torch_threads=1", "env.options.num_threads=1",
+            "env.options.flicker_prob=0.0", f"env.options.env_groups={groups}"])
+        trainer = Trainer(config, tmp_path / f"{kind}-{groups}", progress=False)
+        assert trainer.pipelined == (groups > 1)
+        out = []
+        for _ in range(3):
+            out.append(trainer.collect())
+            graph = {k: v.detach().clone() for k, v in out[-1].graph.items()}
+            trainer.update(out[-1])
+            out[-1].graph = graph
+        return out
+
+    for plain, piped in zip(rollouts(1), rollouts(2), strict=True):
+        for name in ("obs", "actions", "episode_starts", "rewards", "terminated", "truncated", "prev_done"):
+            assert torch.equal(getattr(plain, name), getattr(piped, name)), name
+        # DVRL's log-weights sum the log-likelihood of 84 x 84 pixels (~1e3-1e4): float32 rounding of the
+        # half-size batches reaches ~1e-3 of the weights, hence of the ESS
+        def close(name, a, b):
+            rtol = 5e-3 if kind == "dvrl" and name == "ess" else 1e-5
+            torch.testing.assert_close(a, b, rtol=rtol, atol=1e-5, msg=name)
+
+        for name in ("values", "log_probs", "ess"):
+            close(name, getattr(plain, name), getattr(piped, name))
+        if plain.noise is not None:
+            assert torch.equal(plain.noise.transition, piped.noise.transition)
+        assert plain.graph.keys() == piped.graph.keys()
+        for name in plain.graph:
+            close(name, plain.graph[name], piped.graph[name])

@@ -205,6 +205,11 @@ class FlickeringAtariVecEnv(VectorEnv):
         return_clean_frame: add ``info["raw_frame"]`` (e.g. for video recording).
         max_episode_steps: truncate each game after this many agent steps (default: ALE's
             108,000 emulator frames).
+        env_groups: split the games into this many equal groups, each on its own C++ vector env
+            (``num_envs`` must divide evenly). :meth:`send` and :meth:`recv` then step one group while
+            the caller works on another (the trainer's ``algo.pipeline``). Each group has its own
+            flicker and background generators (seeded ``[seed, 0, g]`` and ``[seed, 1, g]``), so the
+            draws differ from those of one group; games are seeded ``seed + i`` either way.
 
     Bad options (unknown game, bad video source, ...) raise ValueError with one line.
     """
@@ -213,13 +218,17 @@ class FlickeringAtariVecEnv(VectorEnv):
                  num_threads: int | None = None, background: BackgroundVideos | None = None,
                  natural: bool = False, videos: str = "default", video_split: str = "train",
                  min_video_frames: int = 16, return_clean_frame: bool = False,
-                 max_episode_steps: int | None = None):
+                 max_episode_steps: int | None = None, env_groups: int = 1):
         self.game = resolve_game(game)
         if isinstance(flicker_prob, bool) or not isinstance(flicker_prob, (int, float)) or not 0.0 <= flicker_prob <= 1.0:
             raise ValueError(f"flicker_prob must be a number in [0, 1], got {flicker_prob!r}")
         if max_episode_steps is not None and (isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int)
                                               or max_episode_steps < 1):
             raise ValueError(f"max_episode_steps must be an integer >= 1 or null, got {max_episode_steps!r}")
+        if isinstance(env_groups, bool) or not isinstance(env_groups, int) or env_groups < 1 \
+                or int(num_envs) % env_groups:
+            raise ValueError(f"env_groups must be an integer >= 1 that divides num_envs ({num_envs}), "
+                             f"got {env_groups!r}")
         background = _background(background, natural, videos, video_split, min_video_frames)
         self.natural, self.videos, self.video_split = background is not None, videos, video_split
         self.num_envs, self.flicker_prob, self.background = int(num_envs), float(flicker_prob), background
@@ -227,8 +236,10 @@ class FlickeringAtariVecEnv(VectorEnv):
         threads = num_threads or min(self.num_envs, os.cpu_count() or 1)
         frameskip = FRAMESKIP.get(self.game, 4)
         max_frames = FRAMES_PER_GAME if max_episode_steps is None else max_episode_steps * frameskip
-        self._ale = _make_ale(self.game, self.num_envs, threads, max_frames)
-        actions = [a.name for a in self._ale.ale.get_action_set()]
+        size = self.num_envs // env_groups
+        self.groups = [slice(g * size, (g + 1) * size) for g in range(env_groups)]
+        self._ales = [_make_ale(self.game, size, threads, max_frames) for _ in self.groups]
+        actions = [a.name for a in self._ales[0].ale.get_action_set()]
         self._continue_action = actions.index("FIRE" if "FIRE" in actions else "NOOP")
         self.background_value = background_gray_value(self.game) if background is not None else None
         self._table = background_table(self.background_value) if background is not None else None
@@ -242,8 +253,10 @@ class FlickeringAtariVecEnv(VectorEnv):
         self._init_state(np.zeros(self.num_envs, dtype=np.int64))
 
     def _seed_generators(self, seed: int) -> None:
-        self._rng = np.random.default_rng([seed, 0])  # flicker draws
-        self._bg_rng = np.random.default_rng([seed, 1])  # background video draws
+        """Flicker draws and background-video draws, one generator of each per group."""
+        tail = (lambda g: []) if len(self.groups) == 1 else (lambda g: [g])
+        self._rngs = [np.random.default_rng([seed, 0, *tail(g)]) for g in range(len(self.groups))]
+        self._bg_rngs = [np.random.default_rng([seed, 1, *tail(g)]) for g in range(len(self.groups))]
 
     def _init_state(self, lives: np.ndarray) -> None:
         n = self.num_envs
@@ -259,10 +272,14 @@ class FlickeringAtariVecEnv(VectorEnv):
         if seed is not None:
             self._seed_generators(seed)
         self._needs_seed = False
-        obs, ale_info = self._ale.reset(seed=seed)
-        self._init_state(ale_info["lives"])
+        lives, results = np.zeros(self.num_envs, dtype=np.int64), []
+        for g, (sl, ale) in enumerate(zip(self.groups, self._ales, strict=True)):
+            obs, ale_info = ale.reset(seed=None if seed is None else seed + sl.start)
+            lives[sl] = ale_info["lives"]
+            results.append((g, obs))
+        self._init_state(lives)
         start = np.ones(self.num_envs, dtype=bool)
-        frames, info = self._observe(obs[:, 0], start)
+        frames, info = join_groups([self._observe(g, obs[:, 0], start[self.groups[g]]) for g, obs in results])
         zeros = np.zeros(self.num_envs)
         info.update(episode_return=zeros, episode_done=zeros.astype(bool), episode_length=zeros.astype(np.int64),
                     lives=self._lives.copy(), life_lost=zeros.astype(bool))
@@ -270,48 +287,77 @@ class FlickeringAtariVecEnv(VectorEnv):
 
     def step(self, actions):
         """Step all envs; see the class and module docstrings for the returned signals."""
-        acts = np.array(actions, dtype=np.int64).reshape(self.num_envs)
-        acts[self._continue] = self._continue_action
-        obs, reward, term, trunc, ale_info = self._ale.step(acts)
-        restart, forced = self._game_over, self._continue
+        acts = np.asarray(actions).reshape(self.num_envs)
+        for g, sl in enumerate(self.groups):
+            self.send(acts[sl], g)
+        return join_groups([self.recv(g) for g in range(len(self.groups))])
+
+    def send(self, actions, group: int = 0) -> None:
+        """Start stepping the games of ``group`` (envs ``self.groups[group]``) with ``actions``; returns at
+        once while the C++ threads run them. :meth:`recv` collects the result."""
+        sl = self.groups[group]
+        acts = np.array(actions, dtype=np.int64).reshape(sl.stop - sl.start)
+        acts[self._continue[sl]] = self._continue_action
+        self._ales[group].send(acts)
+
+    def recv(self, group: int = 0):
+        """Wait for the step :meth:`send` started for ``group``; ``step``'s results for those envs."""
+        sl = self.groups[group]
+        obs, reward, term, trunc, ale_info = self._ales[group].recv()
+        restart, forced = self._game_over[sl].copy(), self._continue[sl].copy()
         raw = reward.astype(np.float64)
         game_over = term | trunc
-        ep_return, ep_length = self._score(raw, restart, game_over)
+        ep_return, ep_length = self._score(sl, raw, restart, game_over)
         lives = ale_info["lives"].astype(np.int64)
-        life_lost = (lives < self._lives) & ~restart
-        self._lives, self._game_over, self._continue = lives, game_over, life_lost & ~game_over
+        life_lost = (lives < self._lives[sl]) & ~restart
+        self._lives[sl], self._game_over[sl], self._continue[sl] = lives, game_over, life_lost & ~game_over
         train_reward = np.where(restart | forced, 0.0, np.sign(raw)).astype(np.float32)
-        frames, info = self._observe(obs[:, 0], restart | forced)
+        frames, info = self._observe(group, obs[:, 0], restart | forced)
         info.update(episode_return=ep_return, episode_done=game_over, episode_length=ep_length,
                     lives=lives, life_lost=life_lost)
         return frames, train_reward, term | life_lost, trunc.copy(), info
 
-    def _score(self, raw: np.ndarray, restart: np.ndarray, game_over: np.ndarray):
+    def _score(self, sl: slice, raw: np.ndarray, restart: np.ndarray, game_over: np.ndarray):
         """Exact full-game bookkeeping; a C++ restart step begins the next game's count."""
-        self._return = np.where(restart, raw, self._return + raw)
-        self._length = np.where(restart, 0, self._length + 1)
-        return np.where(game_over, self._return, 0.0), np.where(game_over, self._length, 0)
+        self._return[sl] = np.where(restart, raw, self._return[sl] + raw)
+        self._length[sl] = np.where(restart, 0, self._length[sl] + 1)
+        return np.where(game_over, self._return[sl], 0.0), np.where(game_over, self._length[sl], 0)
 
-    def _observe(self, frame: np.ndarray, start: np.ndarray):
-        """Flicker + background for this step; ``start`` marks training-episode starts."""
-        blank = self._rng.random(self.num_envs) < self.flicker_prob
+    def _observe(self, group: int, frame: np.ndarray, start: np.ndarray):
+        """Flicker + background for one group's step; ``start`` marks training-episode starts."""
+        blank = self._rngs[group].random(len(frame)) < self.flicker_prob
         video = None
         if self.background is not None:
-            self._advance_videos(start)
-            video = self.background.frames_at(self.video_index, self.frame_pointer)
+            sl = self.groups[group]
+            self._advance_videos(group, start)
+            video = self.background.frames_at(self.video_index[sl], self.frame_pointer[sl])
         out = composite_frames(frame, blank, self._table, video)[:, None]
         info = {"blanked": blank}
         if self.return_clean_frame:
             info["raw_frame"] = frame.copy()
         return out, info
 
-    def _advance_videos(self, start: np.ndarray) -> None:
-        """Advance every player one frame; envs starting an episode draw a new video and start."""
-        self.frame_pointer = self.background.advance(self.video_index, self.frame_pointer)
+    def _advance_videos(self, group: int, start: np.ndarray) -> None:
+        """Advance the group's players one frame; envs starting an episode draw a new video and start."""
+        sl = self.groups[group]
+        self.frame_pointer[sl] = self.background.advance(self.video_index[sl], self.frame_pointer[sl])
         if start.any():
-            video, pointer = self.background.sample_starts(self._bg_rng, int(start.sum()))
-            self.video_index[start], self.frame_pointer[start] = video, pointer
+            video, pointer = self.background.sample_starts(self._bg_rngs[group], int(start.sum()))
+            self.video_index[sl][start], self.frame_pointer[sl][start] = video, pointer
 
     def close_extras(self, **kwargs) -> None:
-        """Release the C++ vector env."""
-        self._ale = None
+        """Release the C++ vector envs."""
+        self._ales = []
+
+
+def join_groups(parts: list[tuple]) -> tuple:
+    """Concatenate per-group results (arrays, and info dicts of arrays) along the env axis."""
+    if len(parts) == 1:
+        return parts[0]
+    joined = []
+    for items in zip(*parts, strict=True):
+        if isinstance(items[0], dict):
+            joined.append({k: np.concatenate([d[k] for d in items]) for k in items[0]})
+        else:
+            joined.append(np.concatenate(items))
+    return tuple(joined)
