@@ -112,12 +112,13 @@ def make_adapter(vec_env_base):
     return SB3FlickeringAtari
 
 
-def measure_ours(game: str, model: str, seconds: float, threads: int | None, num_envs: int) -> dict[str, Any]:
+def measure_ours(game: str, model: str, seconds: float, threads: int | None, num_envs: int,
+                 env_groups: int = 1) -> dict[str, Any]:
     from dpfrl.config import apply_overrides
     from dpfrl.presets import resolve
     from dpfrl.trainer import Trainer
 
-    overrides = [f"algo.num_envs={num_envs}"]
+    overrides = [f"algo.num_envs={num_envs}", f"env.options.env_groups={env_groups}"]
     if threads:
         overrides += [f"torch_threads={threads}", f"env.options.num_threads={threads}"]
     config = apply_overrides(resolve(f"flickering-atari-{game}", model), overrides)
@@ -133,7 +134,7 @@ def measure_ours(game: str, model: str, seconds: float, threads: int | None, num
         trainer.env.close()
     return {"sps": calls * a.num_envs * a.num_steps / elapsed, "updates": calls, "seconds": elapsed,
             "config": {"algo": a.name, "model": config.model.kind, "num_envs": a.num_envs, "num_steps": a.num_steps,
-                       "hidden_size": config.model.hidden_size,
+                       "hidden_size": config.model.hidden_size, "env_groups": env_groups,
                        "num_particles": config.model.belief.num_particles if model == "dpfrl" else None}}
 
 
@@ -186,7 +187,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-steps", type=int, default=32, help="peer rollout length")
     parser.add_argument("--n-epochs", type=int, default=1, help="peer epochs per rollout")
     parser.add_argument("--batch-size", type=int, default=None, help="peer minibatch (default num_envs*n_steps)")
-    parser.add_argument("--json", help="also write the result here")
+    parser.add_argument("--env-groups", type=int, default=1,
+                        help="our env split into this many pipelined groups (env.options.env_groups)")
+    parser.add_argument("--json", help="also write the result here (a new file)")
     args = parser.parse_args(argv)
     if _sb3() is None:
         print(INSTALL_HINT, file=sys.stderr)
@@ -198,9 +201,16 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"peer_recurrent_ppo: {exc}", file=sys.stderr)
         return 2
+    if args.num_envs % max(args.env_groups, 1) or args.env_groups < 1:
+        print(f"peer_recurrent_ppo: --env-groups must divide --num-envs ({args.num_envs}), got {args.env_groups}",
+              file=sys.stderr)
+        return 2
+    if args.json and os.path.exists(args.json):
+        print(f"peer_recurrent_ppo: {args.json} exists; pass a new --json path", file=sys.stderr)
+        return 2
     if args.threads:
         torch.set_num_threads(args.threads)
-    ours = measure_ours(args.game, args.model, args.seconds, args.threads, args.num_envs)
+    ours = measure_ours(args.game, args.model, args.seconds, args.threads, args.num_envs, args.env_groups)
     peer = measure_peer(args.game, args.seconds, args.threads, args.num_envs, args.n_steps,
                         args.batch_size or args.num_envs * args.n_steps, args.n_epochs)
     _, sb3, _ = _sb3()
@@ -217,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     text = json.dumps(result)
     print(text)
     if args.json:
-        with open(args.json, "w") as handle:
+        with open(args.json, "x") as handle:
             handle.write(json.dumps(result, indent=2) + "\n")
     return 0
 

@@ -241,6 +241,8 @@ def cmd_eval(args) -> int:
 def cmd_bench(args) -> int:
     from dpfrl.bench import run_bench
 
+    if args.json is not None and args.json.exists():
+        raise FileExistsError(f"{args.json} exists; choose another path (results are never overwritten)")
     result = run_bench(args.preset, [m for m in args.models.split(",") if m], args.seconds, args.overrides)
     text = json.dumps(result, indent=2)
     print(text)

@@ -103,3 +103,12 @@ def test_help_for_every_command():
     for command in ("train", "eval", "bench", "demo", "presets"):
         result = subprocess.run([sys.executable, "-m", "dpfrl.cli", command, "--help"], capture_output=True, text=True)
         assert result.returncode == 0 and "usage" in result.stdout
+
+
+def test_bench_refuses_an_existing_json_before_measuring(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    out.write_text("earlier result\n")
+    assert run_cli("bench", "--preset", "cue-memory", "--seconds", "0.1", "--json", out) == 2
+    err = capsys.readouterr().err
+    assert "exists" in err and len(err.strip().splitlines()) == 1
+    assert out.read_text() == "earlier result\n"
