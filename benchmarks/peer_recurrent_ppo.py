@@ -1,6 +1,6 @@
 """Peer benchmark: our end-to-end training throughput vs sb3-contrib's RecurrentPPO on the same Flickering Atari env.
 
-    python benchmarks/peer_recurrent_ppo.py [--seconds 60] [--threads 1] [--game Pong] [--json out.json]
+    python benchmarks/peer_recurrent_ppo.py [--seconds 60] [--threads 1] [--game Pong] [--env-groups 1] [--json out.json]
 
 Both sides train on the same env configuration -- our :class:`~dpfrl.envs.atari.FlickeringAtariVecEnv`
 (ale-py's batched C++ vector env, one 84x84 gray frame, flicker probability 0.5, sticky actions, 16 envs)
