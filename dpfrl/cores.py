@@ -120,6 +120,8 @@ def select_envs(state: Any, index) -> Any:
 def cat_envs(states: list[Any]) -> Any:
     """The states of consecutive env groups joined on the env axis (the inverse of :func:`select_envs`)."""
     first = states[0]
+    if len(states) == 1:
+        return first
     if isinstance(first, ParticleBelief):
         return ParticleBelief(torch.cat([s.particles for s in states]), torch.cat([s.log_weights for s in states]))
     if isinstance(first, torch.Tensor):

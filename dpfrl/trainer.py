@@ -67,8 +67,27 @@ class _Group:
     prev_done: torch.Tensor
 
     def observe(self, obs: torch.Tensor, done: torch.Tensor) -> None:
-        """The env's answer to the group's actions (NEXT_STEP autoreset, as in ``_collect_step``)."""
+        """The env's answer to the group's actions. NEXT_STEP autoreset: the step after a done returns the
+        reset obs, so the one after that starts the next episode."""
         self.episode_start, self.prev_done, self.obs = self.prev_done, done, obs
+
+
+class _WholeEnv:
+    """A vector env without groups seen as one group: ``send`` keeps the actions, ``recv`` steps the env."""
+
+    def __init__(self, env: gym.vector.VectorEnv, num_envs: int):
+        self.env, self.groups, self._actions = env, [slice(0, num_envs)], None
+
+    def send(self, actions, group: int = 0) -> None:
+        self._actions = actions
+
+    def recv(self, group: int = 0):
+        return self.env.step(self._actions)
+
+
+def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
+    """Join per-group tensors on the env axis (one group: the tensor itself, no copy or graph node)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
 class Trainer:
@@ -122,11 +141,7 @@ class Trainer:
         builder = RolloutBuilder(self.state, self.prev_done)
         graph: dict[str, list[torch.Tensor]] = {}
         with torch.set_grad_enabled(self.fused_a2c):
-            if self.pipelined:
-                self._collect_pipelined(builder, graph)
-            else:
-                for _ in range(self.config.algo.num_steps):
-                    self._collect_step(builder, graph)
+            self._collect_steps(builder, graph)
         with torch.no_grad():
             rollout = builder.build(self._bootstrap_value())
         if self.fused_a2c:
@@ -134,56 +149,38 @@ class Trainer:
             self.state = detach_state(self.state)
         return rollout
 
-    def _collect_step(self, builder: RolloutBuilder, graph: dict[str, list[torch.Tensor]]) -> None:
-        noise = self._take_noise()
-        out = self.model.step(self.state, self.obs, self.episode_start, noise)
-        with torch.no_grad():
-            action = self.model.sample(out.dist, False, self.generator)
-        log_prob = self.model.log_prob(out.dist, action)
-        if self.fused_a2c:
-            record_step(graph, self.model, out, action)
-        obs, reward, terminated, truncated, info = self.env.step(self.model.env_action(action))
-        self.stats.add(info)
-        builder.add(noise, obs=self.obs, actions=action, episode_starts=self.episode_start,
-                    rewards=self._tensor(reward * self.config.algo.reward_scale, self.model.log_std_ref.dtype),
-                    terminated=self._tensor(terminated), truncated=self._tensor(truncated),
-                    values=out.value.detach(), log_probs=log_prob.detach(), ess=out.ess.detach())
-        self.state = self.model.with_action(out.state, action)
-        # NEXT_STEP autoreset: the step after a done returns the reset obs, so the one after that starts
-        self.episode_start, self.prev_done = self.prev_done, self._tensor(terminated | truncated)
-        self.obs = self._tensor(obs)
-
-    def _collect_pipelined(self, builder: RolloutBuilder, graph: dict[str, list[torch.Tensor]]) -> None:
-        """``num_steps`` steps as :meth:`_collect_step` takes them, with the env split into groups: a group's
-        games run in the C++ threads (``env.send``) while the policy computes the next group's actions, and
-        ``env.recv`` collects them. The belief noise of a step is drawn for all envs at once; each group
-        then samples its actions, in group order."""
+    def _collect_steps(self, builder: RolloutBuilder, graph: dict[str, list[torch.Tensor]]) -> None:
+        """``num_steps`` steps of every env. An env split into groups (``env.options.env_groups``) is pipelined:
+        a group's games run in the C++ threads (``env.send``) while the policy computes the next group's
+        actions, and ``env.recv`` collects them. Any other env is one group that ``recv`` steps. The belief
+        noise of a step is drawn for all envs at once; each group then samples its actions, in group order."""
+        env = self.env if hasattr(self.env, "groups") else _WholeEnv(self.env, self.config.algo.num_envs)
         groups = [_Group(sl, select_envs(self.state, sl), self.obs[sl], self.episode_start[sl], self.prev_done[sl])
-                  for sl in self.env.groups]
+                  for sl in env.groups]
         noise = self._take_noise()
-        acted = [self._act_group(g, group, noise) for g, group in enumerate(groups)]
+        acted = [self._act_group(env, g, group, noise) for g, group in enumerate(groups)]
         for t in range(self.config.algo.num_steps):
             more = t + 1 < self.config.algo.num_steps
             next_noise = self._take_noise() if more else None
             results, next_acted = [], []
             for g, group in enumerate(groups):
-                results.append(self.env.recv(g))
+                results.append(env.recv(g))
                 group.observe(self._tensor(results[-1][0]), self._tensor(results[-1][2] | results[-1][3]))
                 if more:
-                    next_acted.append(self._act_group(g, group, next_noise))
+                    next_acted.append(self._act_group(env, g, group, next_noise))
             self._record_groups(builder, graph, noise, acted, join_groups(results))
             noise, acted = next_noise, next_acted
         self.state = cat_envs([group.state for group in groups])
         self.obs, self.episode_start, self.prev_done = (
-            torch.cat([getattr(group, name) for group in groups]) for name in ("obs", "episode_start", "prev_done"))
+            _cat([getattr(group, name) for group in groups]) for name in ("obs", "episode_start", "prev_done"))
 
-    def _act_group(self, g: int, group: _Group, noise: StepNoise | None) -> dict[str, Any]:
+    def _act_group(self, env, g: int, group: _Group, noise: StepNoise | None) -> dict[str, Any]:
         """One policy step for group ``g``; its actions go to the env at once (``env.send``)."""
         noise = None if noise is None else select_envs(noise, group.envs)
         out = self.model.step(group.state, group.obs, group.episode_start, noise)
         with torch.no_grad():
             action = self.model.sample(out.dist, False, self.generator)
-        self.env.send(self.model.env_action(action), g)
+        env.send(self.model.env_action(action), g)
         graph: dict[str, list[torch.Tensor]] = {}
         if self.fused_a2c:
             record_step(graph, self.model, out, action)
@@ -194,12 +191,12 @@ class Trainer:
 
     def _record_groups(self, builder: RolloutBuilder, graph: dict[str, list[torch.Tensor]], noise: StepNoise | None,
                        acted: list[dict[str, Any]], result: tuple) -> None:
-        """Add one step of all groups to the rollout (and the acting graph), as :meth:`_collect_step` does."""
+        """Add one step of all groups to the rollout (and the acting graph)."""
         _, reward, terminated, truncated, info = result
         self.stats.add(info)
         for key in acted[0]["graph"]:
-            graph.setdefault(key, []).append(torch.cat([a["graph"][key] for a in acted]))
-        joined = {k: torch.cat([a[k] for a in acted]) for k in acted[0] if k != "graph"}
+            graph.setdefault(key, []).append(_cat([a["graph"][key] for a in acted]))
+        joined = {k: _cat([a[k] for a in acted]) for k in acted[0] if k != "graph"}
         builder.add(noise, **joined,
                     rewards=self._tensor(reward * self.config.algo.reward_scale, self.model.log_std_ref.dtype),
                     terminated=self._tensor(terminated), truncated=self._tensor(truncated))

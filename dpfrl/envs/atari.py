@@ -207,7 +207,7 @@ class FlickeringAtariVecEnv(VectorEnv):
             108,000 emulator frames).
         env_groups: split the games into this many equal groups, each on its own C++ vector env
             (``num_envs`` must divide evenly). :meth:`send` and :meth:`recv` then step one group while
-            the caller works on another (the trainer's ``algo.pipeline``). Each group has its own
+            the caller works on another (the trainer's pipelined collection). Each group has its own
             flicker and background generators (seeded ``[seed, 0, g]`` and ``[seed, 1, g]``), so the
             draws differ from those of one group; games are seeded ``seed + i`` either way.
 
@@ -254,9 +254,9 @@ class FlickeringAtariVecEnv(VectorEnv):
 
     def _seed_generators(self, seed: int) -> None:
         """Flicker draws and background-video draws, one generator of each per group."""
-        tail = (lambda g: []) if len(self.groups) == 1 else (lambda g: [g])
-        self._rngs = [np.random.default_rng([seed, 0, *tail(g)]) for g in range(len(self.groups))]
-        self._bg_rngs = [np.random.default_rng([seed, 1, *tail(g)]) for g in range(len(self.groups))]
+        keys = [[]] if len(self.groups) == 1 else [[g] for g in range(len(self.groups))]
+        self._rngs = [np.random.default_rng([seed, 0, *key]) for key in keys]
+        self._bg_rngs = [np.random.default_rng([seed, 1, *key]) for key in keys]
 
     def _init_state(self, lives: np.ndarray) -> None:
         n = self.num_envs
