@@ -3,7 +3,8 @@
 Both cells update every particle of every env in one batched call: particles ``[B, K, S]`` and the
 per-env input ``x_t = [enc(o_t), enc(a_{t-1})]`` of shape ``[B, D]``. The input-dependent half of every
 affine map is computed once per env and broadcast over the K particles, which is exact and saves a factor
-K of input matmuls.
+K of input matmuls. Its weight gradient over all the steps of a backward pass is one matmul
+(:class:`dpfrl.deferred_grad.DeferredGradLinear`).
 
 PF-GRU (Ma et al. 2020, as DPFRL's appendix states it):
 
@@ -24,6 +25,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from dpfrl.deferred_grad import DeferredGradLinear
 
 __all__ = ["PFGRUCell", "PFLSTMCell", "TransitionCell", "make_transition"]
 
@@ -63,7 +66,8 @@ class PFGRUCell(TransitionCell):
         self.hidden_size = self.state_size = hidden_size
         self.min_std = min_std
         self.activation = activation
-        self.x_proj = nn.Linear(input_size, 4 * hidden_size)  # z, r, sigma, n parts from x (with biases)
+        # z, r, sigma, n parts from x (with biases); one weight-gradient matmul per backward pass over all steps
+        self.x_proj = DeferredGradLinear(input_size, 4 * hidden_size)
         self.h_proj = nn.Linear(hidden_size, 3 * hidden_size, bias=False)  # z, r, sigma parts from h
         self.n_proj = nn.Linear(hidden_size, hidden_size, bias=False)  # n part from r * h
 
@@ -94,7 +98,7 @@ class PFLSTMCell(TransitionCell):
         self.hidden_size = hidden_size
         self.state_size = 2 * hidden_size
         self.min_std = min_std
-        self.x_proj = nn.Linear(input_size, 5 * hidden_size)  # i, f, o, g, sigma from x
+        self.x_proj = DeferredGradLinear(input_size, 5 * hidden_size)  # i, f, o, g, sigma from x
         self.h_proj = nn.Linear(hidden_size, 5 * hidden_size, bias=False)
 
     def forward(
