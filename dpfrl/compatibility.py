@@ -26,6 +26,7 @@ from torch import nn
 
 from dpfrl.belief import ParticleBelief, normalise_log_weights
 from dpfrl.decoders import GaussianDecoder
+from dpfrl.deferred_grad import DeferredGradLinear
 
 __all__ = ["COMPATIBILITIES", "CompatibilityFunction", "GenerativeCompatibility", "make_compatibility"]
 
@@ -38,7 +39,7 @@ class CompatibilityFunction(nn.Module):
     def __init__(self, hidden_size: int, input_size: int):
         super().__init__()
         self.h_proj = nn.Linear(hidden_size, 1, bias=False)
-        self.x_proj = nn.Linear(input_size, 1)  # holds b_o
+        self.x_proj = DeferredGradLinear(input_size, 1)  # holds b_o; gradients batched like the transition's
 
     def log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """log f_obs for hidden ``[B, K, H]`` and per-env input ``x [B, D]``; the x part is shared over K."""

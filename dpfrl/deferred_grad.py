@@ -1,20 +1,28 @@
-"""A linear layer whose weight gradient is one matmul per backward pass, however often it was called.
+"""Linear layers whose gradients are batched over all their calls in one backward pass.
 
 The transition's input projection ``x_proj`` (``[enc(o_t), enc(a_{t-1})] -> 4H``, 1.7M of DPFRL's 2.4M
-Atari parameters) is called once per time step and per env group while acting. With ``nn.Linear`` every
-call adds its own ``[4H, D]`` weight gradient (a thin ``[4H, B] x [B, D]`` matmul that writes the whole
-7 MB matrix) into ``.grad`` (another pass over it): 5 to 10 passes per A2C update, bound by memory
-bandwidth on a CPU. :class:`DeferredGradLinear` computes the input gradient at once, as usual, but keeps
-each call's output gradient and input; when the backward pass ends, it adds ``G^T X`` over all calls in one
-matmul (and the bias gradient ``sum(G)``). The gradient is the same sum, in a different order (equal up to
-float rounding; ``tests/test_deferred_grad.py``).
+Atari parameters) is called once per time step and per env group while acting. With ``nn.Linear`` each
+call's backward computes a thin weight gradient ``[4H, B] x [B, D]`` that writes the whole 7 MB matrix,
+adds it into ``.grad`` (another pass over it), and computes its input gradient ``[B, 4H] x [4H, D]``, which
+reads it again: 10 to 20 passes over the matrix per A2C update, bound by memory bandwidth on a CPU.
 
-The weight gradient lands in ``.grad`` when the engine finishes the backward pass (before ``.backward()``
-returns), which is ``.backward()``'s contract. ``torch.autograd.grad`` with the weight among its inputs is
-not supported: use ``deferred=False`` for that.
+:class:`DeferredGradLinear` keeps each call's output gradient during the backward pass. When the pass ends
+(the autograd engine's final callback, before ``.backward()`` returns) it computes, over all calls at once,
+the weight gradient ``G^T X`` and the bias gradient ``sum(G)`` (added into ``.grad``) and the input
+gradients ``G W``, which it then sends on into the graph that produced the inputs (the encoders) in one
+more backward call. The gradients are the same sums in a different order: equal up to float rounding
+(``tests/test_deferred_grad.py``).
+
+Limits, both loud rather than silent: an input of a deferred layer may not also feed another op whose
+gradient reaches the input's own graph in the same pass (that graph would be freed before the deferred
+gradients arrive: autograd raises "backward through the graph a second time"), and ``torch.autograd.grad``
+with a deferred layer's weight among its inputs is not supported. ``deferred=False`` gives plain
+``nn.Linear`` behaviour.
 """
 
 from __future__ import annotations
+
+import threading
 
 import torch
 from torch import nn
@@ -23,26 +31,45 @@ from torch.nn import functional as F
 __all__ = ["DeferredGradLinear"]
 
 
-class _Pending:
-    """The (output gradient, input) pairs of one layer in the running backward pass."""
+class _PendingPass(threading.local):
+    """The deferred gradients of the backward pass running in this thread."""
 
-    def __init__(self, layer: DeferredGradLinear):
-        self.layer, self.grads, self.inputs, self.queued = layer, [], [], False
+    def __init__(self):
+        self.calls: list[tuple[DeferredGradLinear, torch.Tensor, torch.Tensor, torch.Tensor | None]] = []
+        self.queued = False
 
-    def add(self, grad: torch.Tensor, x: torch.Tensor) -> None:
-        self.grads.append(grad.reshape(-1, grad.shape[-1]))
-        self.inputs.append(x.reshape(-1, x.shape[-1]))
+    def add(self, layer, grad, x, source) -> None:
+        self.calls.append((layer, grad.reshape(-1, grad.shape[-1]), x, source))
         if not self.queued:  # run flush when this backward pass ends
             self.queued = True
             torch.autograd.Variable._execution_engine.queue_callback(self.flush)
 
     def flush(self) -> None:
-        grads, inputs = torch.cat(self.grads), torch.cat(self.inputs)
-        self.grads, self.inputs, self.queued = [], [], False
-        weight, bias = self.layer.weight, self.layer.bias
-        _accumulate(weight, grads.t() @ inputs)
-        if bias is not None:
-            _accumulate(bias, grads.sum(0))
+        calls, self.calls, self.queued = self.calls, [], False
+        by_layer: dict[int, list] = {}
+        for call in calls:
+            by_layer.setdefault(id(call[0]), []).append(call)
+        sources: dict[int, list] = {}  # id(input with a graph) -> [input, its summed gradient]
+        for group in by_layer.values():
+            layer = group[0][0]
+            grads = torch.cat([g for _, g, _, _ in group])
+            inputs = torch.cat([x.reshape(-1, x.shape[-1]) for _, _, x, _ in group])
+            _accumulate(layer.weight, grads.t() @ inputs)
+            if layer.bias is not None:
+                _accumulate(layer.bias, grads.sum(0))
+            if any(source is not None for *_, source in group):
+                grad_inputs = (grads @ layer.weight.detach()).split([g.shape[0] for _, g, _, _ in group])
+                for (_, _, x, source), gx in zip(group, grad_inputs, strict=True):
+                    if source is not None:
+                        entry = sources.setdefault(id(source), [source, None])
+                        gx = gx.reshape(x.shape)
+                        entry[1] = gx if entry[1] is None else entry[1] + gx
+        if sources:
+            tensors, grads = zip(*sources.values(), strict=True)
+            torch.autograd.backward(list(tensors), list(grads))
+
+
+_PENDING = _PendingPass()
 
 
 def _accumulate(param: torch.Tensor, grad: torch.Tensor) -> None:
@@ -52,30 +79,38 @@ def _accumulate(param: torch.Tensor, grad: torch.Tensor) -> None:
         param.grad.add_(grad)
 
 
+class _Source:
+    """Holds the attached input out of autograd's sight (a tensor argument would become a graph edge)."""
+
+    def __init__(self, tensor: torch.Tensor | None):
+        self.tensor = tensor
+
+
 class _DeferredLinearFunction(torch.autograd.Function):
+    """``linear(x, weight, bias)`` on a detached ``x``; the backward only records the output gradient."""
+
     @staticmethod
-    def forward(ctx, x, weight, bias, pending):
-        ctx.save_for_backward(x, weight)
-        ctx.pending = pending
+    def forward(ctx, x, weight, bias, layer, source):
+        ctx.save_for_backward(x)
+        ctx.layer, ctx.source = layer, source
         return F.linear(x, weight, bias)
 
     @staticmethod
     def backward(ctx, grad):
-        x, weight = ctx.saved_tensors
-        ctx.pending.add(grad, x)
-        grad_x = grad @ weight if ctx.needs_input_grad[0] else None
-        return grad_x, None, None, None
+        (x,) = ctx.saved_tensors
+        _PENDING.add(ctx.layer, grad, x, ctx.source.tensor)
+        return None, None, None, None, None
 
 
 class DeferredGradLinear(nn.Linear):
-    """``nn.Linear`` with the weight and bias gradients of all its calls in one backward pass batched."""
+    """``nn.Linear`` whose weight, bias and input gradients of all calls in one backward pass are batched."""
 
     def __init__(self, in_features: int, out_features: int, bias: bool = True, deferred: bool = True):
         super().__init__(in_features, out_features, bias=bias)
         self.deferred = deferred
-        self._pending = _Pending(self)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.deferred and torch.is_grad_enabled() and self.weight.requires_grad:
-            return _DeferredLinearFunction.apply(x, self.weight, self.bias, self._pending)
+            source = _Source(x if x.requires_grad else None)
+            return _DeferredLinearFunction.apply(x.detach(), self.weight, self.bias, self, source)
         return F.linear(x, self.weight, self.bias)

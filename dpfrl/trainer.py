@@ -30,6 +30,7 @@ from dpfrl.envs.atari import join_groups
 from dpfrl.envs.factory import make_vec_env
 from dpfrl.envs.state import env_state, load_env_state
 from dpfrl.logger import EpisodeStats, RunLogger
+from dpfrl.optim import RMSprop
 from dpfrl.particle_filter import StepNoise
 from dpfrl.ppo import ppo_update
 from dpfrl.storage import Rollout, RolloutBuilder
@@ -52,7 +53,7 @@ def build_model(config: TrainConfig, env: gym.vector.VectorEnv, device: torch.de
 def make_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.Optimizer:
     a = config.algo
     if a.optimizer == "rmsprop":
-        return torch.optim.RMSprop(model.parameters(), lr=a.lr, alpha=a.rms_alpha, eps=a.eps)
+        return RMSprop(model.parameters(), lr=a.lr, alpha=a.rms_alpha, eps=a.eps)  # torch's update, bit for bit
     return torch.optim.Adam(model.parameters(), lr=a.lr, eps=a.eps)
 
 

@@ -6,6 +6,7 @@ import pytest
 import torch
 from torch import nn
 
+from dpfrl import deferred_grad
 from dpfrl.deferred_grad import DeferredGradLinear
 from dpfrl.transition import PFGRUCell, PFLSTMCell
 
@@ -48,7 +49,7 @@ def test_gradient_is_in_place_when_backward_returns_and_accumulates_like_nn_line
         plain(x).sum().backward()
     torch.testing.assert_close(deferred.weight.grad, plain.weight.grad)
     torch.testing.assert_close(deferred.bias.grad, plain.bias.grad)
-    assert deferred._pending.grads == [] and not deferred._pending.queued
+    assert deferred_grad._PENDING.calls == [] and not deferred_grad._PENDING.queued
 
 
 def test_leading_axes_no_grad_and_deepcopy():
@@ -62,7 +63,7 @@ def test_leading_axes_no_grad_and_deepcopy():
     twin = copy.deepcopy(deferred)
     twin.zero_grad(set_to_none=True)
     twin(x).sum().backward()
-    assert twin.weight.grad is not None and deferred._pending is not twin._pending
+    assert twin.weight.grad is not None and deferred.weight.grad is not twin.weight.grad
 
 
 @pytest.mark.parametrize("cell_cls", [PFGRUCell, PFLSTMCell])
@@ -84,3 +85,25 @@ def test_transition_gradients_equal_with_and_without_deferral(cell_cls):
         grads.append({name: q.grad.clone() for name, q in cell.named_parameters()})
     for name in grads[0]:
         torch.testing.assert_close(grads[0][name], grads[1][name], rtol=1e-10, atol=1e-12)
+
+
+def test_input_gradients_reach_the_graph_that_made_the_inputs():
+    """An encoder before two deferred layers (one on a prefix of its output, as f_obs reads enc(o) of
+    [enc(o), enc(a)]) gets the same gradients as with plain layers."""
+    torch.manual_seed(2)
+    encoder = nn.Linear(5, 6).double()
+    first, second = DeferredGradLinear(6, 4).double(), DeferredGradLinear(3, 4).double()
+    obs = torch.randn(4, 2, 5, dtype=torch.float64)
+    grads = []
+    for deferred in (True, False):
+        first.deferred = second.deferred = deferred
+        for m in (encoder, first, second):
+            m.zero_grad(set_to_none=True)
+        h = torch.zeros(2, 4, dtype=torch.float64)
+        for t in range(4):
+            code = torch.relu(encoder(obs[t]))
+            h = torch.tanh(first(code) + second(code[:, :3]) * h)
+        h.sum().backward()
+        grads.append([p.grad.clone() for m in (encoder, first, second) for p in m.parameters()])
+    for got, want in zip(*grads, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)

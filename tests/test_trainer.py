@@ -144,6 +144,32 @@ def test_fused_a2c_loss_equals_recomputed_loss(tmp_path, kind):
         torch.testing.assert_close(g, p.grad, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("belief", [{}, {"fobs_input": "obs_action"}, {"cell": "pflstm"}])
+def test_deferred_gradients_equal_plain_gradients_for_the_whole_model(tmp_path, belief):
+    """The batched gradients of the input projections (DeferredGradLinear) against plain nn.Linear ones, for
+    the fused A2C loss of one rollout: every parameter, encoders included."""
+    from dpfrl.a2c import a2c_loss
+    from dpfrl.deferred_grad import DeferredGradLinear
+
+    grads = []
+    for deferred in (True, False):  # two identically seeded trainers collect the same rollout
+        config = tiny_config("dpfrl")
+        config = dataclasses.replace(config, model=dataclasses.replace(
+            config.model, belief=dataclasses.replace(config.model.belief, **belief)))
+        trainer = Trainer(config, tmp_path / str(deferred), progress=False)
+        layers = [m for m in trainer.model.modules() if isinstance(m, DeferredGradLinear)]
+        assert layers
+        for m in layers:
+            m.deferred = deferred
+        rollout = trainer.collect()
+        loss, _ = a2c_loss(trainer.model, [rollout], trainer.config.algo, graph=rollout.graph)
+        loss.backward()
+        grads.append({n: p.grad.clone() for n, p in trainer.model.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and "obs_encoder.net.0.weight" in grads[0]
+    for name in grads[0]:
+        torch.testing.assert_close(grads[0][name], grads[1][name], rtol=1e-5, atol=1e-7)
+
+
 def test_episode_stats_keep_extra_episode_metrics_and_round_trip():
     from dpfrl.logger import EpisodeStats
 

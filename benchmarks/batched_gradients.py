@@ -1,0 +1,109 @@
+"""Batched input-projection gradients and the zero-safe RMSprop against the plain versions, side by side.
+
+    python benchmarks/batched_gradients.py [--preset flickering-atari-Pong] [--model dpfrl] [--groups 1]
+                                           [--updates 20] [--rounds 3] [--threads 1] [--json out.json]
+
+Two identically seeded trainers take turns, each round running ``--updates`` training iterations
+(``trainer.update(trainer.collect())``) on each after three warm-up iterations:
+
+* ``plain``: every ``DeferredGradLinear`` set to ``deferred=False`` (``nn.Linear`` behaviour: a weight and
+  input gradient per call) and the optimiser replaced by ``torch.optim.RMSprop`` with the same settings;
+* ``batched``: the defaults (``dpfrl.deferred_grad`` and ``dpfrl.optim.RMSprop``).
+
+Both compute the same algorithm (the gradients agree up to float rounding; the optimisers bit for bit).
+Per trainer and round it prints the mean wall time of ``collect()`` and ``update()`` and the end-to-end
+agent steps/s. ``--groups 2`` runs both with pipelined collection (``env.options.env_groups``), where the
+projection is called twice per time step. Compare figures of one run only: this machine's speed drifts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from dpfrl.config import apply_overrides
+from dpfrl.deferred_grad import DeferredGradLinear
+from dpfrl.presets import resolve
+from dpfrl.trainer import Trainer
+
+
+def _make_plain(trainer: Trainer) -> int:
+    """Switch ``trainer`` to per-call gradients and torch's RMSprop; returns the number of layers switched."""
+    layers = [m for m in trainer.model.modules() if isinstance(m, DeferredGradLinear)]
+    for m in layers:
+        m.deferred = False
+    a = trainer.config.algo
+    if a.optimizer == "rmsprop":
+        trainer.optimizer = torch.optim.RMSprop(trainer.model.parameters(), lr=a.lr, alpha=a.rms_alpha, eps=a.eps)
+    return len(layers)
+
+
+def _measure(trainer: Trainer, updates: int) -> dict[str, float]:
+    collect = update = 0.0
+    for _ in range(updates):
+        t0 = time.perf_counter()
+        rollout = trainer.collect()
+        t1 = time.perf_counter()
+        trainer.update(rollout)
+        collect, update = collect + t1 - t0, update + time.perf_counter() - t1
+    a = trainer.config.algo
+    return {"collect_ms": 1e3 * collect / updates, "update_ms": 1e3 * update / updates,
+            "end_to_end_sps": updates * a.num_envs * a.num_steps / (collect + update)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="flickering-atari-Pong")
+    p.add_argument("--model", default="dpfrl")
+    p.add_argument("--groups", type=int, default=1, help="env groups (2: pipelined collection)")
+    p.add_argument("--updates", type=int, default=20, help="training iterations per trainer and round")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--threads", type=int, default=1, help="torch threads and C++ env threads per group")
+    p.add_argument("--json", help="also write the figures here")
+    args = p.parse_args(argv)
+    if args.groups < 1 or args.updates < 1 or args.rounds < 1:
+        print("batched_gradients: --groups, --updates and --rounds must be >= 1", file=sys.stderr)
+        return 2
+    if args.json and Path(args.json).exists():
+        print(f"batched_gradients: {args.json} exists; pass a new --json path", file=sys.stderr)
+        return 2
+    trainers = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in ("plain", "batched"):
+            config = apply_overrides(resolve(args.preset, args.model), [
+                f"torch_threads={args.threads}", f"env.options.num_threads={args.threads}",
+                f"env.options.env_groups={args.groups}"])
+            trainer = Trainer(config, f"{tmp}/{name}", progress=False)
+            if name == "plain" and _make_plain(trainer) == 0:
+                print(f"batched_gradients: model {args.model!r} has no DeferredGradLinear layer; pick a DPFRL model",
+                      file=sys.stderr)
+                return 2
+            for _ in range(3):
+                trainer.update(trainer.collect())
+            trainers[name] = trainer
+        rows = []
+        for r in range(args.rounds):
+            for name, trainer in trainers.items():
+                row = {"round": r, "gradients": name, **_measure(trainer, args.updates)}
+                rows.append(row)
+                print(f"round {r}  {name:7s}  collect {row['collect_ms']:.1f} ms  update {row['update_ms']:.1f} ms  "
+                      f"end to end {row['end_to_end_sps']:.0f} agent steps/s", flush=True)
+    plain = [x["end_to_end_sps"] for x in rows if x["gradients"] == "plain"]
+    batched = [x["end_to_end_sps"] for x in rows if x["gradients"] == "batched"]
+    ratio = sum(batched) / sum(plain)
+    print(f"batched / plain end-to-end: {ratio:.3f} (mean over {args.rounds} rounds, env_groups={args.groups})")
+    if args.json:
+        with open(args.json, "x") as f:
+            json.dump({"preset": args.preset, "model": args.model, "groups": args.groups, "threads": args.threads,
+                       "rows": rows, "ratio": ratio}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

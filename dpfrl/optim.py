@@ -1,0 +1,64 @@
+"""RMSprop, bit for bit torch's, without the square root of exact zeros.
+
+The paper's A2C (and the authors' code) uses ``torch.optim.RMSprop(alpha=0.99, eps=1e-5)``. Its step takes
+``sqrt(v)`` of the running mean of squared gradients ``v``; in DPFRL's input projection about half of ``v``
+is exactly zero (inputs that ReLU keeps at zero give zero gradients), and on the CPUs measured here a square
+root of 0.0 runs 10 to 15 times slower than one of a positive number (``docs/reproduction.md``,
+Throughput). This class takes the root of ``max(v, floor)`` instead, with ``floor = (eps * 2^-26)^2``:
+``sqrt(floor)`` is below half a float32 unit in the last place of ``eps``, so ``sqrt(max(v, floor)) + eps``
+rounds to the same float32 number as ``sqrt(v) + eps`` for every ``v >= 0``. The parameters and the
+optimiser state are the same bits as torch's (``tests/test_optim.py``), and checkpoints are interchangeable.
+
+Only the plain configuration takes this path (no momentum, not centred, no weight decay, not maximising,
+float32 parameters); anything else runs ``torch.optim.RMSprop.step`` unchanged.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["RMSprop"]
+
+
+class RMSprop(torch.optim.RMSprop):
+    """``torch.optim.RMSprop`` with a zero-safe square root (same results, see the module docstring)."""
+
+    def step(self, closure=None):
+        if not all(_plain(group) for group in self.param_groups):
+            return super().step(closure)
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        with torch.no_grad():
+            for group in self.param_groups:
+                self._step_group(group)
+        return loss
+
+    def _step_group(self, group) -> None:
+        alpha, eps, lr = group["alpha"], group["eps"], float(group["lr"])
+        floor = (eps * 2.0 ** -26) ** 2
+        for p in group["params"]:
+            if p.grad is None:
+                continue
+            if p.grad.is_sparse:
+                raise RuntimeError("RMSprop does not support sparse gradients")
+            state = self.state[p]
+            if len(state) == 0:  # as torch initialises it
+                state["step"] = torch.zeros((), dtype=torch.get_default_dtype())
+                state["square_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            state["step"] += 1
+            grad, square_avg = p.grad, state["square_avg"]
+            square_avg.mul_(alpha).addcmul_(grad, grad, value=1 - alpha)
+            if p.dtype == torch.float32 and floor >= torch.finfo(torch.float32).tiny:
+                avg = square_avg.clamp_min(floor).sqrt_()
+            else:
+                avg = square_avg.sqrt()
+            p.addcdiv_(grad, avg.add_(eps), value=-lr)
+
+
+def _plain(group) -> bool:
+    return (group["momentum"] == 0 and not group["centered"] and group["weight_decay"] == 0
+            and not group["maximize"] and not group["differentiable"] and not group["capturable"]
+            and not torch.is_tensor(group["lr"])
+            and all(not torch.is_complex(p) for p in group["params"]))
