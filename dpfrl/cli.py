@@ -68,7 +68,9 @@ def _parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="throughput benchmark (JSON)", description="Agent steps/s: env, policy, training.")
     b.add_argument("--preset", default="mountain-hike-l100")
     b.add_argument("--models", default="dpfrl,gru", help="comma-separated model kinds")
-    b.add_argument("--seconds", type=float, default=5.0, help="time per measurement")
+    b.add_argument("--seconds", type=float, default=5.0, help="time per measurement (over all rounds)")
+    b.add_argument("--rounds", type=int, default=3,
+                   help="env-only, policy-only and end-to-end take turns in this many rounds (default 3)")
     b.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     b.add_argument("--json", type=Path, help="also write the JSON here")
     b.set_defaults(func=cmd_bench)
@@ -243,7 +245,10 @@ def cmd_bench(args) -> int:
 
     if args.json is not None and args.json.exists():
         raise FileExistsError(f"{args.json} exists; choose another path (results are never overwritten)")
-    result = run_bench(args.preset, [m for m in args.models.split(",") if m], args.seconds, args.overrides)
+    if args.rounds < 1 or args.seconds <= 0:
+        raise ValueError(f"bench: --rounds must be >= 1 and --seconds > 0, got {args.rounds} and {args.seconds}")
+    result = run_bench(args.preset, [m for m in args.models.split(",") if m], args.seconds, args.overrides,
+                       args.rounds)
     text = json.dumps(result, indent=2)
     print(text)
     if args.json is not None:

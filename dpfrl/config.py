@@ -128,6 +128,10 @@ class TrainConfig:
     """Evaluation episodes with fresh beliefs at the end of training (0: none)."""
     torch_threads: int = 0
     """torch.set_num_threads; 0 leaves torch's default."""
+    retain_freed_memory: bool = True
+    """glibc only: keep freed memory in the process instead of returning it to the OS (mallopt), so the
+    large tensors of every update are not page-faulted in afresh (about 3,400 page faults per Atari A2C
+    update removed, docs/reproduction.md). The process keeps its peak memory. Ignored without glibc."""
 
     def __post_init__(self) -> None:
         _check(self.total_steps >= 1, f"total_steps: expected >= 1, got {self.total_steps}")

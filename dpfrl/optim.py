@@ -51,10 +51,18 @@ class RMSprop(torch.optim.RMSprop):
             grad, square_avg = p.grad, state["square_avg"]
             square_avg.mul_(alpha).addcmul_(grad, grad, value=1 - alpha)
             if p.dtype == torch.float32 and floor >= torch.finfo(torch.float32).tiny:
-                avg = square_avg.clamp_min(floor).sqrt_()
+                avg = torch.clamp_min(square_avg, floor, out=self._scratch(p)).sqrt_()
             else:
                 avg = square_avg.sqrt()
             p.addcdiv_(grad, avg.add_(eps), value=-lr)
+
+    def _scratch(self, p: torch.Tensor) -> torch.Tensor:
+        """A reused buffer for sqrt(v) + eps (not optimiser state: it is not saved)."""
+        scratch = self.__dict__.setdefault("_scratch_buffers", {})
+        buf = scratch.get(p)
+        if buf is None or buf.shape != p.shape:
+            buf = scratch[p] = torch.empty_like(p, memory_format=torch.preserve_format)
+        return buf
 
 
 def _plain(group) -> bool:

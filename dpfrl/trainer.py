@@ -9,6 +9,7 @@ the episode statistics and the counters.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import signal
 import time
@@ -37,6 +38,22 @@ from dpfrl.storage import Rollout, RolloutBuilder
 from dpfrl.validation import ValidationRunner
 
 __all__ = ["Trainer", "build_model", "make_optimizer", "resolve_device"]
+
+
+def retain_freed_memory() -> bool:
+    """Tell glibc's malloc to keep freed memory (no trimming, no mmap up to 32 MB); False without glibc.
+
+    By default glibc serves allocations above a threshold with fresh mmaps and returns freed heap tops to the
+    OS, so each update's multi-megabyte gradients and optimiser temporaries are zero-filled and page-faulted
+    in again. The settings are process-wide and apply to later allocations.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3  # glibc's mallopt parameter numbers
+    return all(libc.mallopt(param, value) == 1 for param, value in (
+        (m_mmap_threshold, 32 << 20), (m_trim_threshold, 1 << 30), (m_top_pad, 64 << 20)))
 
 
 def resolve_device(name: str) -> torch.device:
@@ -99,6 +116,8 @@ class Trainer:
         self.config, self.run_dir = config, Path(run_dir)
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
+        if config.retain_freed_memory:
+            retain_freed_memory()
         self.device = resolve_device(config.device)
         torch.manual_seed(config.seed)
         a = config.algo
@@ -142,38 +161,47 @@ class Trainer:
         builder = RolloutBuilder(self.state, self.prev_done)
         graph: dict[str, list[torch.Tensor]] = {}
         with torch.set_grad_enabled(self.fused_a2c):
-            self._collect_steps(builder, graph)
+            bootstrap_value = self._collect_steps(builder, graph)
         with torch.no_grad():
-            rollout = builder.build(self._bootstrap_value())
+            rollout = builder.build(bootstrap_value)
         if self.fused_a2c:
             rollout.graph = {k: torch.stack(v) for k, v in graph.items()}
             self.state = detach_state(self.state)
         return rollout
 
-    def _collect_steps(self, builder: RolloutBuilder, graph: dict[str, list[torch.Tensor]]) -> None:
-        """``num_steps`` steps of every env. An env split into groups (``env.options.env_groups``) is pipelined:
-        a group's games run in the C++ threads (``env.send``) while the policy computes the next group's
-        actions, and ``env.recv`` collects them. Any other env is one group that ``recv`` steps. The belief
-        noise of a step is drawn for all envs at once; each group then samples its actions, in group order."""
+    def _collect_steps(self, builder: RolloutBuilder, graph: dict[str, list[torch.Tensor]]) -> torch.Tensor:
+        """``num_steps`` steps of every env; returns the bootstrap value V(b_T) ``[B]``.
+
+        An env split into groups (``env.options.env_groups``) is pipelined: a group's games run in the C++
+        threads (``env.send``) while the policy computes the next group's actions, and ``env.recv`` collects
+        them; after the last step, a group's look-ahead value is computed while the later groups' games still
+        run. Any other env is one group that ``recv`` steps. The belief noise of a step is drawn for all envs
+        at once; each group then samples its actions, in group order."""
         env = self.env if hasattr(self.env, "groups") else _WholeEnv(self.env, self.config.algo.num_envs)
         groups = [_Group(sl, select_envs(self.state, sl), self.obs[sl], self.episode_start[sl], self.prev_done[sl])
                   for sl in env.groups]
         noise = self._take_noise()
         acted = [self._act_group(env, g, group, noise) for g, group in enumerate(groups)]
+        values = []
         for t in range(self.config.algo.num_steps):
             more = t + 1 < self.config.algo.num_steps
             next_noise = self._take_noise() if more else None
+            if not more:  # the look-ahead step's noise, kept for the next rollout's first step
+                self.pending_noise = self.model.draw_noise(self.config.algo.num_envs, self.generator)
             results, next_acted = [], []
             for g, group in enumerate(groups):
                 results.append(env.recv(g))
                 group.observe(self._tensor(results[-1][0]), self._tensor(results[-1][2] | results[-1][3]))
                 if more:
                     next_acted.append(self._act_group(env, g, group, next_noise))
+                else:
+                    values.append(self._bootstrap_value(group))
             self._record_groups(builder, graph, noise, acted, join_groups(results))
             noise, acted = next_noise, next_acted
         self.state = cat_envs([group.state for group in groups])
         self.obs, self.episode_start, self.prev_done = (
             _cat([getattr(group, name) for group in groups]) for name in ("obs", "episode_start", "prev_done"))
+        return _cat(values)
 
     def _act_group(self, env, g: int, group: _Group, noise: StepNoise | None) -> dict[str, Any]:
         """One policy step for group ``g``; its actions go to the env at once (``env.send``)."""
@@ -208,10 +236,11 @@ class Trainer:
         self.pending_noise = None
         return noise
 
-    def _bootstrap_value(self) -> torch.Tensor:
-        """V(b_T) from a look-ahead step whose noise is kept for the next rollout's first step."""
-        self.pending_noise = self.model.draw_noise(self.config.algo.num_envs, self.generator)
-        return self.model.step(self.state, self.obs, self.episode_start, self.pending_noise).value
+    def _bootstrap_value(self, group: _Group) -> torch.Tensor:
+        """V(b_T) of one group from a look-ahead step with its slice of ``pending_noise``."""
+        noise = None if self.pending_noise is None else select_envs(self.pending_noise, group.envs)
+        with torch.no_grad():
+            return self.model.step(group.state, group.obs, group.episode_start, noise).value
 
     # ----- update -----
     def update(self, rollout: Rollout) -> dict[str, float]:

@@ -10,3 +10,20 @@ def test_bench_reports_all_figures():
         for key in ("env_only_sps", "policy_only_sps", "end_to_end_sps"):
             assert r[key] > 0
         assert abs(r["end_to_end_over_env_only"] - r["end_to_end_sps"] / r["env_only_sps"]) < 1e-9
+
+
+def test_bench_rounds_take_turns_and_add_up():
+    result = run_bench("cue-memory", ["gru"], 0.3, ["torch_threads=1"], rounds=3)
+    r = result["results"]["gru"]
+    assert result["rounds"] == 3 and len(r["per_round"]) == 3
+    for key in ("env_only_sps", "policy_only_sps", "end_to_end_sps"):
+        per_round = [x[key] for x in r["per_round"]]
+        assert min(per_round) <= r[key] <= max(per_round)  # the total rate lies between the rounds'
+
+
+def test_bench_refuses_bad_rounds(capsys):
+    from dpfrl.cli import main
+
+    assert main(["bench", "--preset", "cue-memory", "--models", "gru", "--rounds", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--rounds" in err[0]

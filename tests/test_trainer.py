@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -225,3 +226,18 @@ def test_pipelined_collection_equals_plain_collection(kind, tmp_path):
         assert plain.graph.keys() == piped.graph.keys()
         for name in plain.graph:
             close(name, plain.graph[name], piped.graph[name])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
+def test_retain_freed_memory_stops_page_faults_of_repeated_large_allocations():
+    import resource
+
+    from dpfrl.trainer import retain_freed_memory
+
+    assert retain_freed_memory()
+    for _ in range(3):  # warm: the heap grows once
+        torch.ones(4 << 20).sum()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):  # 16 MB each: without the settings, each one is a fresh mmap of 4,096 pages
+        torch.ones(4 << 20).sum()
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before < 1000
