@@ -1,10 +1,11 @@
 """Peer benchmark: our end-to-end training throughput vs sb3-contrib's RecurrentPPO on the same Flickering Atari env.
 
-    python benchmarks/peer_recurrent_ppo.py [--seconds 60] [--threads 1] [--game Pong] [--env-groups 1] [--json out.json]
+    python benchmarks/peer_recurrent_ppo.py [--seconds 60] [--rounds 3] [--threads 1] [--game Pong] [--env-groups 1]
+                                            [--json out.json]
 
 Both sides train on the same env configuration -- our :class:`~dpfrl.envs.atari.FlickeringAtariVecEnv`
 (ale-py's batched C++ vector env, one 84x84 gray frame, flicker probability 0.5, sticky actions, 16 envs)
--- in one process, one after the other:
+-- in one process, taking turns in ``--rounds`` rounds of ``--seconds / --rounds`` each:
 
 * ours: the ``flickering-atari-<Game>`` preset (A2C, 16 envs x 5 steps, DPFRL K=15 H=256 by default), the
   same loop as ``dpfrl bench``'s end-to-end figure (``trainer.update(trainer.collect())``).
@@ -12,8 +13,9 @@ Both sides train on the same env configuration -- our :class:`~dpfrl.envs.atari.
   one minibatch (``--batch-size``, default 16*32: one gradient step per rollout, as A2C takes), its other
   settings at their defaults (NatureCNN + LSTM 256), through :class:`SB3FlickeringAtari`.
 
-Figures are agent steps (summed over envs) per second of wall time over ``--seconds`` each, after one
-warm-up rollout+update. The JSON line holds both, their ratio (ours / peer) and the thread settings.
+Figures are agent steps (summed over envs) per second of wall time over ``--seconds`` each (all rounds
+together), after one warm-up rollout+update each. The JSON line holds both, their ratio (ours / peer), every
+round's figures and the thread settings.
 ``--threads N`` sets ``torch.set_num_threads(N)`` and the C++ env's worker threads for both sides.
 
 Needs the ``peers`` extra (``pip install 'dpfrl[peers]'``); without it the script says so and exits 2.
@@ -112,73 +114,104 @@ def make_adapter(vec_env_base):
     return SB3FlickeringAtari
 
 
-def measure_ours(game: str, model: str, seconds: float, threads: int | None, num_envs: int,
-                 env_groups: int = 1) -> dict[str, Any]:
-    from dpfrl.config import apply_overrides
-    from dpfrl.presets import resolve
-    from dpfrl.trainer import Trainer
+class Ours:
+    """Our trainer on the ``flickering-atari-<game>`` preset; ``run(seconds)`` times whole collect+update cycles."""
 
-    overrides = [f"algo.num_envs={num_envs}", f"env.options.env_groups={env_groups}"]
-    if threads:
-        overrides += [f"torch_threads={threads}", f"env.options.num_threads={threads}"]
-    config = apply_overrides(resolve(f"flickering-atari-{game}", model), overrides)
-    a = config.algo
-    with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(config, tmp, progress=False)
-        trainer.update(trainer.collect())  # warm-up
+    def __init__(self, game: str, model: str, threads: int | None, num_envs: int, env_groups: int = 1):
+        from dpfrl.config import apply_overrides
+        from dpfrl.presets import resolve
+        from dpfrl.trainer import Trainer
+
+        overrides = [f"algo.num_envs={num_envs}", f"env.options.env_groups={env_groups}"]
+        if threads:
+            overrides += [f"torch_threads={threads}", f"env.options.num_threads={threads}"]
+        self.config = config = apply_overrides(resolve(f"flickering-atari-{game}", model), overrides)
+        self._tmp = tempfile.TemporaryDirectory()
+        self.trainer = Trainer(config, self._tmp.name, progress=False)
+        self.trainer.update(self.trainer.collect())  # warm-up
+        self.steps, self.seconds, self.updates, self.rounds = 0, 0.0, 0, []
+        a = config.algo
+        self.info = {"algo": a.name, "model": config.model.kind, "num_envs": a.num_envs, "num_steps": a.num_steps,
+                     "hidden_size": config.model.hidden_size, "env_groups": env_groups,
+                     "num_particles": config.model.belief.num_particles if model == "dpfrl" else None}
+
+    def run(self, seconds: float) -> None:
+        a = self.config.algo
         calls, start = 0, time.perf_counter()
         while time.perf_counter() - start < seconds:
-            trainer.update(trainer.collect())
+            self.trainer.update(self.trainer.collect())
             calls += 1
         elapsed = time.perf_counter() - start
-        trainer.env.close()
-    return {"sps": calls * a.num_envs * a.num_steps / elapsed, "updates": calls, "seconds": elapsed,
-            "config": {"algo": a.name, "model": config.model.kind, "num_envs": a.num_envs, "num_steps": a.num_steps,
-                       "hidden_size": config.model.hidden_size, "env_groups": env_groups,
-                       "num_particles": config.model.belief.num_particles if model == "dpfrl" else None}}
+        self.steps, self.seconds, self.updates = self.steps + calls * a.num_envs * a.num_steps, \
+            self.seconds + elapsed, self.updates + calls
+        self.rounds.append(calls * a.num_envs * a.num_steps / elapsed)
+
+    def close(self) -> None:
+        self.trainer.env.close()
+        self._tmp.cleanup()
 
 
-def measure_peer(game: str, seconds: float, threads: int | None, num_envs: int, n_steps: int, batch_size: int,
-                 n_epochs: int) -> dict[str, Any]:
-    sb3_contrib, _, vec_env_base = _sb3()
-    from stable_baselines3.common.callbacks import BaseCallback
+class Peer:
+    """sb3-contrib RecurrentPPO on the same env; ``run(seconds)`` times whole rollout+update cycles."""
 
-    from dpfrl.envs.atari import FlickeringAtariVecEnv
+    def __init__(self, game: str, threads: int | None, num_envs: int, n_steps: int, batch_size: int,
+                 n_epochs: int):
+        sb3_contrib, _, vec_env_base = _sb3()
+        from stable_baselines3.common.callbacks import BaseCallback
 
-    class Timer(BaseCallback):
-        """Times whole rollout+update cycles: from the 2nd rollout start (after a warm-up cycle) on."""
+        from dpfrl.envs.atari import FlickeringAtariVecEnv
 
-        def __init__(self):
-            super().__init__()
-            self.starts: list[tuple[float, int]] = []
-            self.stop = False
+        class Timer(BaseCallback):
+            """Records rollout starts; stops learn() once ``budget`` seconds passed since the first one."""
 
-        def _on_rollout_start(self) -> None:
-            self.starts.append((time.perf_counter(), self.num_timesteps))
-            if len(self.starts) >= 2 and self.starts[-1][0] - self.starts[1][0] >= seconds:
-                self.stop = True
+            def __init__(self):
+                super().__init__()
+                self.starts: list[tuple[float, int]] = []
+                self.budget = 0.0
 
-        def _on_step(self) -> bool:
-            return not self.stop
+            def _on_rollout_start(self) -> None:
+                self.starts.append((time.perf_counter(), self.num_timesteps))
 
-    env = FlickeringAtariVecEnv(game, num_envs=num_envs, seed=0, flicker_prob=0.5, num_threads=threads)
-    venv = make_adapter(vec_env_base)(env)
-    model = sb3_contrib.RecurrentPPO("CnnLstmPolicy", venv, n_steps=n_steps, batch_size=batch_size,
-                                     n_epochs=n_epochs, learning_rate=1e-4, gamma=0.99, seed=0, device="cpu",
-                                     verbose=0)
-    timer = Timer()
-    model.learn(total_timesteps=10**12, callback=timer)
-    (t0, s0), (t1, s1) = timer.starts[1], timer.starts[-1]
-    venv.close()
-    return {"sps": (s1 - s0) / (t1 - t0), "updates": len(timer.starts) - 2, "seconds": t1 - t0,
-            "config": {"algo": "RecurrentPPO", "policy": "CnnLstmPolicy", "num_envs": num_envs, "n_steps": n_steps,
-                       "n_epochs": n_epochs, "batch_size": batch_size,
-                       "lstm_hidden_size": model.policy.lstm_actor.hidden_size}}
+            def _on_step(self) -> bool:
+                return len(self.starts) < 2 or time.perf_counter() - self.starts[0][0] < self.budget
+
+        env = FlickeringAtariVecEnv(game, num_envs=num_envs, seed=0, flicker_prob=0.5, num_threads=threads)
+        self.venv = make_adapter(vec_env_base)(env)
+        self.model = sb3_contrib.RecurrentPPO("CnnLstmPolicy", self.venv, n_steps=n_steps, batch_size=batch_size,
+                                              n_epochs=n_epochs, learning_rate=1e-4, gamma=0.99, seed=0,
+                                              device="cpu", verbose=0)
+        self.timer = Timer()
+        self._learn(0.0)  # warm-up: one rollout+update
+        self.steps, self.seconds, self.updates, self.rounds = 0, 0.0, 0, []
+        self.info = {"algo": "RecurrentPPO", "policy": "CnnLstmPolicy", "num_envs": num_envs, "n_steps": n_steps,
+                     "n_epochs": n_epochs, "batch_size": batch_size,
+                     "lstm_hidden_size": self.model.policy.lstm_actor.hidden_size}
+
+    def _learn(self, seconds: float) -> None:
+        self.timer.starts, self.timer.budget = [], seconds
+        self.model.learn(total_timesteps=10**12, callback=self.timer, reset_num_timesteps=False)
+
+    def run(self, seconds: float) -> None:
+        """Whole cycles from the first rollout start of this call to the start of the one learn() stopped in."""
+        self._learn(seconds)
+        (t0, s0), (t1, s1) = self.timer.starts[0], self.timer.starts[-1]
+        self.steps, self.seconds = self.steps + s1 - s0, self.seconds + t1 - t0
+        self.updates += len(self.timer.starts) - 1
+        self.rounds.append((s1 - s0) / (t1 - t0))
+
+    def close(self) -> None:
+        self.venv.close()
+
+
+def _summary(side) -> dict[str, Any]:
+    return {"sps": side.steps / side.seconds, "updates": side.updates, "seconds": side.seconds,
+            "per_round_sps": side.rounds, "config": side.info}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seconds", type=float, default=60.0, help="measurement time per side")
+    parser.add_argument("--seconds", type=float, default=60.0, help="measurement time per side (over all rounds)")
+    parser.add_argument("--rounds", type=int, default=3, help="the two sides take turns in this many rounds")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads and C++ env threads for both sides (default: the libraries' defaults)")
     parser.add_argument("--game", default="Pong")
@@ -205,19 +238,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"peer_recurrent_ppo: --env-groups must divide --num-envs ({args.num_envs}), got {args.env_groups}",
               file=sys.stderr)
         return 2
+    if args.rounds < 1 or args.seconds <= 0:
+        print(f"peer_recurrent_ppo: --rounds must be >= 1 and --seconds > 0, got {args.rounds} and {args.seconds}",
+              file=sys.stderr)
+        return 2
     if args.json and os.path.exists(args.json):
         print(f"peer_recurrent_ppo: {args.json} exists; pass a new --json path", file=sys.stderr)
         return 2
     if args.threads:
         torch.set_num_threads(args.threads)
-    ours = measure_ours(args.game, args.model, args.seconds, args.threads, args.num_envs, args.env_groups)
-    peer = measure_peer(args.game, args.seconds, args.threads, args.num_envs, args.n_steps,
-                        args.batch_size or args.num_envs * args.n_steps, args.n_epochs)
+    ours = Ours(args.game, args.model, args.threads, args.num_envs, args.env_groups)
+    peer = Peer(args.game, args.threads, args.num_envs, args.n_steps, args.batch_size or args.num_envs * args.n_steps,
+                args.n_epochs)
+    for _ in range(args.rounds):  # take turns, so that both sides see the same drift of the machine's speed
+        ours.run(args.seconds / args.rounds)
+        peer.run(args.seconds / args.rounds)
+    ours.close()
+    peer.close()
+    ours, peer = _summary(ours), _summary(peer)
     _, sb3, _ = _sb3()
     import sb3_contrib
 
     result = {
-        "env": f"flickering-atari-{args.game}", "seconds_per_measurement": args.seconds,
+        "env": f"flickering-atari-{args.game}", "seconds_per_measurement": args.seconds, "rounds": args.rounds,
         "ours_sps": ours["sps"], "peer_sps": peer["sps"], "ours_over_peer": ours["sps"] / peer["sps"],
         "ours": ours, "peer": peer,
         "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "env_threads": args.threads,
