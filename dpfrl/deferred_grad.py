@@ -17,7 +17,8 @@ Limits, both loud rather than silent: an input of a deferred layer may not also 
 gradient reaches the input's own graph in the same pass (that graph would be freed before the deferred
 gradients arrive: autograd raises "backward through the graph a second time"), and ``torch.autograd.grad``
 with a deferred layer's weight among its inputs is not supported. ``deferred=False`` gives plain
-``nn.Linear`` behaviour.
+``nn.Linear`` behaviour, and so does any input on a GPU (the batching was measured on CPUs only; no GPU was
+available to measure or test it).
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ class DeferredGradLinear(nn.Linear):
         self.deferred = deferred
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.deferred and torch.is_grad_enabled() and self.weight.requires_grad:
+        if self.deferred and torch.is_grad_enabled() and self.weight.requires_grad and x.device.type == "cpu":
             source = _Source(x if x.requires_grad else None)
             return _DeferredLinearFunction.apply(x.detach(), self.weight, self.bias, self, source)
         return F.linear(x, self.weight, self.bias)
