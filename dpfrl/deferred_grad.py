@@ -37,16 +37,21 @@ class _PendingPass(threading.local):
 
     def __init__(self):
         self.calls: list[tuple[DeferredGradLinear, torch.Tensor, torch.Tensor, torch.Tensor | None]] = []
-        self.queued = False
+        self.task: int | None = None  # the autograd graph task the calls belong to
 
     def add(self, layer, grad, x, source) -> None:
-        self.calls.append((layer, grad.reshape(-1, grad.shape[-1]), x, source))
-        if not self.queued:  # run flush when this backward pass ends
-            self.queued = True
+        task = torch._C._current_graph_task_id()
+        if task != self.task:  # a new backward pass: run flush when it ends (drops calls of a pass that raised)
+            self.calls, self.task = [], task
             torch.autograd.Variable._execution_engine.queue_callback(self.flush)
+        self.calls.append((layer, grad.reshape(-1, grad.shape[-1]), x, source))
+
+    @property
+    def queued(self) -> bool:
+        return self.task is not None
 
     def flush(self) -> None:
-        calls, self.calls, self.queued = self.calls, [], False
+        calls, self.calls, self.task = self.calls, [], None
         by_layer: dict[int, list] = {}
         for call in calls:
             by_layer.setdefault(id(call[0]), []).append(call)

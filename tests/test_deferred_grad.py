@@ -107,3 +107,32 @@ def test_input_gradients_reach_the_graph_that_made_the_inputs():
         grads.append([p.grad.clone() for m in (encoder, first, second) for p in m.parameters()])
     for got, want in zip(*grads, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+
+
+def test_stacked_deferred_layers_and_a_backward_pass_that_raised():
+    torch.manual_seed(3)
+    first, second = DeferredGradLinear(5, 6).double(), DeferredGradLinear(6, 2).double()
+    x = torch.randn(4, 5, dtype=torch.float64)
+
+    class Fail(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, a):
+            return a.clone()
+
+        @staticmethod
+        def backward(ctx, g):
+            raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):  # second's backward runs, then the pass raises
+        (second(Fail.apply(first(x))) ** 2).sum().backward()
+    for m in (first, second):
+        m.zero_grad(set_to_none=True)
+    grads = []
+    for deferred in (True, False):
+        first.deferred = second.deferred = deferred
+        (second(torch.tanh(first(x))) ** 2).sum().backward()
+        grads.append([p.grad.clone() for m in (first, second) for p in m.parameters()])
+        for m in (first, second):
+            m.zero_grad(set_to_none=True)
+    for got, want in zip(*grads, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
