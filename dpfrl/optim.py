@@ -1,4 +1,4 @@
-"""RMSprop, bit for bit torch's, without the square root of exact zeros.
+"""RMSprop and Adam, bit for bit torch's, without the square root of exact zeros.
 
 The paper's A2C (and the authors' code) uses ``torch.optim.RMSprop(alpha=0.99, eps=1e-5)``. Its step takes
 ``sqrt(v)`` of the running mean of squared gradients ``v``; in DPFRL's input projection about half of ``v``
@@ -11,13 +11,17 @@ optimiser state are the same bits as torch's (``tests/test_optim.py``), and chec
 
 Only the plain configuration takes this path (no momentum, not centred, no weight decay, not maximising,
 float32 parameters); anything else runs ``torch.optim.RMSprop.step`` unchanged.
+
+:class:`Adam` (the PPO presets' optimiser) does the same for ``sqrt(v) / sqrt(1 - beta2^t) + eps``, with the floor
+``(eps 2^-26 sqrt(1 - beta2^t))^2`` of its step (no AMSGrad, no weight decay, not maximising; otherwise
+``torch.optim.Adam.step``).
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["RMSprop"]
+__all__ = ["Adam", "RMSprop"]
 
 
 class RMSprop(torch.optim.RMSprop):
@@ -57,12 +61,68 @@ class RMSprop(torch.optim.RMSprop):
             p.addcdiv_(grad, avg.add_(eps), value=-lr)
 
     def _scratch(self, p: torch.Tensor) -> torch.Tensor:
-        """A reused buffer for sqrt(v) + eps (not optimiser state: it is not saved)."""
-        scratch = self.__dict__.setdefault("_scratch_buffers", {})
-        buf = scratch.get(p)
-        if buf is None or buf.shape != p.shape:
-            buf = scratch[p] = torch.empty_like(p, memory_format=torch.preserve_format)
-        return buf
+        return _scratch(self, p)
+
+
+def _scratch(optimizer, p: torch.Tensor) -> torch.Tensor:
+    """A reused buffer for the denominator (not optimiser state: it is not saved)."""
+    scratch = optimizer.__dict__.setdefault("_scratch_buffers", {})
+    buf = scratch.get(p)
+    if buf is None or buf.shape != p.shape:
+        buf = scratch[p] = torch.empty_like(p, memory_format=torch.preserve_format)
+    return buf
+
+
+class Adam(torch.optim.Adam):
+    """``torch.optim.Adam`` with a zero-safe square root (same results, see the module docstring)."""
+
+    def step(self, closure=None):
+        if not all(_plain_adam(group) for group in self.param_groups):
+            return super().step(closure)
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        with torch.no_grad():
+            for group in self.param_groups:
+                self._step_group(group)
+        return loss
+
+    def _step_group(self, group) -> None:
+        beta1, beta2 = group["betas"]
+        eps, lr = group["eps"], float(group["lr"])
+        for p in group["params"]:
+            if p.grad is None:
+                continue
+            if p.grad.is_sparse:
+                raise RuntimeError("Adam does not support sparse gradients, please consider SparseAdam instead")
+            state = self.state[p]
+            if len(state) == 0:  # as torch initialises it
+                state["step"] = torch.tensor(0.0, dtype=torch.get_default_dtype())
+                state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            state["step"] += 1
+            grad, exp_avg, exp_avg_sq = p.grad, state["exp_avg"], state["exp_avg_sq"]
+            exp_avg.lerp_(grad, 1 - beta1)
+            exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            step = state["step"].item()
+            step_size = lr / (1 - beta1 ** step)
+            bias_correction2_sqrt = (1 - beta2 ** step) ** 0.5
+            floor = (eps * 2.0 ** -26 * bias_correction2_sqrt) ** 2
+            if p.dtype == torch.float32 and floor >= torch.finfo(torch.float32).tiny:
+                root = torch.clamp_min(exp_avg_sq, floor, out=_scratch(self, p)).sqrt_()
+            else:
+                root = exp_avg_sq.sqrt()
+            denom = root.div_(bias_correction2_sqrt).add_(eps)
+            p.addcdiv_(exp_avg, denom, value=-step_size)
+
+
+def _plain_adam(group) -> bool:
+    return (not group["amsgrad"] and group["weight_decay"] == 0 and not group["maximize"]
+            and not group["differentiable"] and not group["capturable"] and not group.get("fused")
+            and not group.get("decoupled_weight_decay", False) and not torch.is_tensor(group["lr"])
+            and not any(torch.is_tensor(b) for b in group["betas"])
+            and all(not torch.is_complex(p) for p in group["params"]))
 
 
 def _plain(group) -> bool:

@@ -31,7 +31,7 @@ from dpfrl.envs.atari import join_groups
 from dpfrl.envs.factory import make_vec_env
 from dpfrl.envs.state import env_state, load_env_state
 from dpfrl.logger import EpisodeStats, RunLogger
-from dpfrl.optim import RMSprop
+from dpfrl.optim import Adam, RMSprop
 from dpfrl.particle_filter import StepNoise
 from dpfrl.ppo import ppo_update
 from dpfrl.storage import Rollout, RolloutBuilder
@@ -71,7 +71,7 @@ def make_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.O
     a = config.algo
     if a.optimizer == "rmsprop":
         return RMSprop(model.parameters(), lr=a.lr, alpha=a.rms_alpha, eps=a.eps)  # torch's update, bit for bit
-    return torch.optim.Adam(model.parameters(), lr=a.lr, eps=a.eps)
+    return Adam(model.parameters(), lr=a.lr, eps=a.eps)  # torch's update, bit for bit
 
 
 @dataclass

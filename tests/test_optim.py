@@ -1,11 +1,11 @@
-"""dpfrl.optim.RMSprop: the same bits as torch.optim.RMSprop."""
+"""dpfrl.optim.RMSprop and Adam: the same bits as torch.optim.RMSprop and torch.optim.Adam."""
 
 import copy
 
 import pytest
 import torch
 
-from dpfrl.optim import RMSprop
+from dpfrl.optim import Adam, RMSprop
 
 
 def _params(seed: int):
@@ -61,3 +61,21 @@ def test_state_dicts_are_interchangeable_with_torch_rmsprop():
     theirs.step()
     assert all(torch.equal(a, b) for a, b in zip(ours_p, torch_p, strict=True))
     assert set(torch.optim.RMSprop(_params(2)).state_dict()) == set(ours.state_dict())
+
+
+@pytest.mark.parametrize("options", [{}, {"eps": 1e-5, "lr": 3e-4}, {"amsgrad": True}, {"weight_decay": 0.1}])
+def test_adam_parameters_and_state_equal_torch_adam_bit_for_bit(options):
+    ours_p, torch_p = _params(3), _params(3)
+    options = {"lr": 1e-2, **options}
+    ours, theirs = Adam(ours_p, **options), torch.optim.Adam(torch_p, **options)
+    for step in range(25):
+        for params in (ours_p, torch_p):
+            for p, g in zip(params, _grads(step, params), strict=True):
+                p.grad = None if g is None else g.clone()
+        ours.step()
+        theirs.step()
+        for a, b in zip(ours_p, torch_p, strict=True):
+            assert torch.equal(a, b), step
+    for a, b in zip(ours_p, torch_p, strict=True):
+        for key, value in theirs.state[b].items():
+            assert torch.equal(ours.state[a][key], value) and ours.state[a][key].dtype == value.dtype, key
