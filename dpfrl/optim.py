@@ -3,7 +3,7 @@
 The paper's A2C (and the authors' code) uses ``torch.optim.RMSprop(alpha=0.99, eps=1e-5)``. Its step takes
 ``sqrt(v)`` of the running mean of squared gradients ``v``; in DPFRL's input projection about half of ``v``
 is exactly zero (inputs that ReLU keeps at zero give zero gradients), and on the CPUs measured here a square
-root of 0.0 runs 10 to 15 times slower than one of a positive number (``docs/reproduction.md``,
+root of 0.0 ran about 16 times slower than one of a positive number (``docs/reproduction.md``,
 Throughput). This class takes the root of ``max(v, floor)`` instead, with ``floor = (eps * 2^-26)^2``:
 ``sqrt(floor)`` is below half a float32 unit in the last place of ``eps``, so ``sqrt(max(v, floor)) + eps``
 rounds to the same float32 number as ``sqrt(v) + eps`` for every ``v >= 0``. The parameters and the
@@ -55,13 +55,10 @@ class RMSprop(torch.optim.RMSprop):
             grad, square_avg = p.grad, state["square_avg"]
             square_avg.mul_(alpha).addcmul_(grad, grad, value=1 - alpha)
             if p.dtype == torch.float32 and floor >= torch.finfo(torch.float32).tiny:
-                avg = torch.clamp_min(square_avg, floor, out=self._scratch(p)).sqrt_()
+                avg = torch.clamp_min(square_avg, floor, out=_scratch(self, p)).sqrt_()
             else:
                 avg = square_avg.sqrt()
             p.addcdiv_(grad, avg.add_(eps), value=-lr)
-
-    def _scratch(self, p: torch.Tensor) -> torch.Tensor:
-        return _scratch(self, p)
 
 
 def _scratch(optimizer, p: torch.Tensor) -> torch.Tensor:
