@@ -7,8 +7,8 @@ Two identically seeded trainers take turns, each round running ``--updates`` tra
 (``trainer.update(trainer.collect())``) on each after three warm-up iterations:
 
 * ``plain``: every ``DeferredGradLinear`` set to ``deferred=False`` (``nn.Linear`` behaviour: a weight and
-  input gradient per call) and the optimiser replaced by ``torch.optim.RMSprop`` with the same settings;
-* ``batched``: the defaults (``dpfrl.deferred_grad`` and ``dpfrl.optim.RMSprop``).
+  input gradient per call) and the optimiser replaced by ``torch.optim.RMSprop`` (or ``Adam``) with the same settings;
+* ``batched``: the defaults (``dpfrl.deferred_grad`` and ``dpfrl.optim``).
 
 Both compute the same algorithm (the gradients agree up to float rounding; the optimisers bit for bit).
 Per trainer and round it prints the mean wall time of ``collect()`` and ``update()`` and the end-to-end
@@ -22,14 +22,12 @@ import argparse
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import torch
+from training_loop import build_trainer, measure_updates
 
-from dpfrl.config import apply_overrides
 from dpfrl.deferred_grad import DeferredGradLinear
-from dpfrl.presets import resolve
 from dpfrl.trainer import Trainer
 
 
@@ -38,23 +36,10 @@ def _make_plain(trainer: Trainer) -> int:
     layers = [m for m in trainer.model.modules() if isinstance(m, DeferredGradLinear)]
     for m in layers:
         m.deferred = False
-    a = trainer.config.algo
-    if a.optimizer == "rmsprop":
-        trainer.optimizer = torch.optim.RMSprop(trainer.model.parameters(), lr=a.lr, alpha=a.rms_alpha, eps=a.eps)
+    a, params = trainer.config.algo, trainer.model.parameters()
+    trainer.optimizer = (torch.optim.RMSprop(params, lr=a.lr, alpha=a.rms_alpha, eps=a.eps) if a.optimizer == "rmsprop"
+                         else torch.optim.Adam(params, lr=a.lr, eps=a.eps))
     return len(layers)
-
-
-def _measure(trainer: Trainer, updates: int) -> dict[str, float]:
-    collect = update = 0.0
-    for _ in range(updates):
-        t0 = time.perf_counter()
-        rollout = trainer.collect()
-        t1 = time.perf_counter()
-        trainer.update(rollout)
-        collect, update = collect + t1 - t0, update + time.perf_counter() - t1
-    a = trainer.config.algo
-    return {"collect_ms": 1e3 * collect / updates, "update_ms": 1e3 * update / updates,
-            "end_to_end_sps": updates * a.num_envs * a.num_steps / (collect + update)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,21 +61,17 @@ def main(argv: list[str] | None = None) -> int:
     trainers = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("plain", "batched"):
-            config = apply_overrides(resolve(args.preset, args.model), [
-                f"torch_threads={args.threads}", f"env.options.num_threads={args.threads}",
-                f"env.options.env_groups={args.groups}"])
-            trainer = Trainer(config, f"{tmp}/{name}", progress=False)
+            trainer = build_trainer(args.preset, args.model, args.threads, args.groups, f"{tmp}/{name}")
             if name == "plain" and _make_plain(trainer) == 0:
                 print(f"batched_gradients: model {args.model!r} has no DeferredGradLinear layer; pick a DPFRL model",
                       file=sys.stderr)
                 return 2
-            for _ in range(3):
-                trainer.update(trainer.collect())
+            measure_updates(trainer, 3)  # warm-up
             trainers[name] = trainer
         rows = []
         for r in range(args.rounds):
             for name, trainer in trainers.items():
-                row = {"round": r, "gradients": name, **_measure(trainer, args.updates)}
+                row = {"round": r, "gradients": name, **measure_updates(trainer, args.updates)}
                 rows.append(row)
                 print(f"round {r}  {name:7s}  collect {row['collect_ms']:.1f} ms  update {row['update_ms']:.1f} ms  "
                       f"end to end {row['end_to_end_sps']:.0f} agent steps/s", flush=True)

@@ -20,8 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from dpfrl.config import apply_overrides
-from dpfrl.presets import resolve
+from training_loop import build_trainer, measure_updates
+
 from dpfrl.trainer import Trainer
 
 
@@ -40,18 +40,9 @@ class _RecvTimer:
 
 
 def _measure(trainer: Trainer, updates: int, timer: _RecvTimer) -> dict[str, float]:
-    collect = update = 0.0
     timer.seconds = 0.0
-    for _ in range(updates):
-        t0 = time.perf_counter()
-        rollout = trainer.collect()
-        t1 = time.perf_counter()
-        trainer.update(rollout)
-        collect, update = collect + t1 - t0, update + time.perf_counter() - t1
-    a = trainer.config.algo
-    return {"collect_ms": 1e3 * collect / updates, "update_ms": 1e3 * update / updates,
-            "recv_wait_ms": 1e3 * timer.seconds / updates,
-            "end_to_end_sps": updates * a.num_envs * a.num_steps / (collect + update)}
+    row = measure_updates(trainer, updates)
+    return {**row, "recv_wait_ms": 1e3 * timer.seconds / updates}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,12 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     trainers = {}
     with tempfile.TemporaryDirectory() as tmp:
         for groups in (1, args.groups):
-            config = apply_overrides(resolve(args.preset, args.model), [
-                f"torch_threads={args.threads}", f"env.options.num_threads={args.threads}",
-                f"env.options.env_groups={groups}"])
-            trainer = Trainer(config, f"{tmp}/g{groups}", progress=False)
-            for _ in range(3):
-                trainer.update(trainer.collect())
+            trainer = build_trainer(args.preset, args.model, args.threads, groups, f"{tmp}/g{groups}")
+            measure_updates(trainer, 3)  # warm-up
             trainers[groups] = (trainer, _RecvTimer(trainer.env))
         rows = []
         for r in range(args.rounds):

@@ -24,11 +24,11 @@ import torch
 __all__ = ["Adam", "RMSprop"]
 
 
-class RMSprop(torch.optim.RMSprop):
-    """``torch.optim.RMSprop`` with a zero-safe square root (same results, see the module docstring)."""
+class _ZeroSafeStep:
+    """``step()`` of a torch optimiser subclass: its own ``_step_group`` for plain groups, torch's otherwise."""
 
     def step(self, closure=None):
-        if not all(_plain(group) for group in self.param_groups):
+        if not all(self._plain(group) for group in self.param_groups):
             return super().step(closure)
         loss = None
         if closure is not None:
@@ -38,6 +38,10 @@ class RMSprop(torch.optim.RMSprop):
             for group in self.param_groups:
                 self._step_group(group)
         return loss
+
+
+class RMSprop(_ZeroSafeStep, torch.optim.RMSprop):
+    """``torch.optim.RMSprop`` with a zero-safe square root (same results, see the module docstring)."""
 
     def _step_group(self, group) -> None:
         alpha, eps, lr = group["alpha"], group["eps"], float(group["lr"])
@@ -54,36 +58,30 @@ class RMSprop(torch.optim.RMSprop):
             state["step"] += 1
             grad, square_avg = p.grad, state["square_avg"]
             square_avg.mul_(alpha).addcmul_(grad, grad, value=1 - alpha)
-            if p.dtype == torch.float32 and floor >= torch.finfo(torch.float32).tiny:
-                avg = torch.clamp_min(square_avg, floor, out=_scratch(self, p)).sqrt_()
-            else:
-                avg = square_avg.sqrt()
-            p.addcdiv_(grad, avg.add_(eps), value=-lr)
+            p.addcdiv_(grad, _zero_safe_sqrt(self, p, square_avg, floor).add_(eps), value=-lr)
+
+    @staticmethod
+    def _plain(group) -> bool:
+        return (group["momentum"] == 0 and not group["centered"] and group["weight_decay"] == 0
+                and not group["maximize"] and not group["differentiable"] and not group["capturable"]
+                and not torch.is_tensor(group["lr"])
+                and all(not torch.is_complex(p) for p in group["params"]))
 
 
-def _scratch(optimizer, p: torch.Tensor) -> torch.Tensor:
-    """A reused buffer for the denominator (not optimiser state: it is not saved)."""
+def _zero_safe_sqrt(optimizer, p: torch.Tensor, v: torch.Tensor, floor: float) -> torch.Tensor:
+    """sqrt(max(v, floor)) into a reused buffer (not optimiser state: it is not saved); a plain new sqrt(v)
+    where the floor does not apply (not float32, or a floor below float32's smallest normal number)."""
+    if p.dtype != torch.float32 or floor < torch.finfo(torch.float32).tiny:
+        return v.sqrt()
     scratch = optimizer.__dict__.setdefault("_scratch_buffers", {})
     buf = scratch.get(p)
     if buf is None or buf.shape != p.shape:
         buf = scratch[p] = torch.empty_like(p, memory_format=torch.preserve_format)
-    return buf
+    return torch.clamp_min(v, floor, out=buf).sqrt_()
 
 
-class Adam(torch.optim.Adam):
+class Adam(_ZeroSafeStep, torch.optim.Adam):
     """``torch.optim.Adam`` with a zero-safe square root (same results, see the module docstring)."""
-
-    def step(self, closure=None):
-        if not all(_plain_adam(group) for group in self.param_groups):
-            return super().step(closure)
-        loss = None
-        if closure is not None:
-            with torch.enable_grad():
-                loss = closure()
-        with torch.no_grad():
-            for group in self.param_groups:
-                self._step_group(group)
-        return loss
 
     def _step_group(self, group) -> None:
         beta1, beta2 = group["betas"]
@@ -106,24 +104,13 @@ class Adam(torch.optim.Adam):
             step_size = lr / (1 - beta1 ** step)
             bias_correction2_sqrt = (1 - beta2 ** step) ** 0.5
             floor = (eps * 2.0 ** -26 * bias_correction2_sqrt) ** 2
-            if p.dtype == torch.float32 and floor >= torch.finfo(torch.float32).tiny:
-                root = torch.clamp_min(exp_avg_sq, floor, out=_scratch(self, p)).sqrt_()
-            else:
-                root = exp_avg_sq.sqrt()
-            denom = root.div_(bias_correction2_sqrt).add_(eps)
+            denom = _zero_safe_sqrt(self, p, exp_avg_sq, floor).div_(bias_correction2_sqrt).add_(eps)
             p.addcdiv_(exp_avg, denom, value=-step_size)
 
-
-def _plain_adam(group) -> bool:
-    return (not group["amsgrad"] and group["weight_decay"] == 0 and not group["maximize"]
-            and not group["differentiable"] and not group["capturable"] and not group.get("fused")
-            and not group.get("decoupled_weight_decay", False) and not torch.is_tensor(group["lr"])
-            and not any(torch.is_tensor(b) for b in group["betas"])
-            and all(not torch.is_complex(p) for p in group["params"]))
-
-
-def _plain(group) -> bool:
-    return (group["momentum"] == 0 and not group["centered"] and group["weight_decay"] == 0
-            and not group["maximize"] and not group["differentiable"] and not group["capturable"]
-            and not torch.is_tensor(group["lr"])
-            and all(not torch.is_complex(p) for p in group["params"]))
+    @staticmethod
+    def _plain(group) -> bool:
+        return (not group["amsgrad"] and group["weight_decay"] == 0 and not group["maximize"]
+                and not group["differentiable"] and not group["capturable"] and not group.get("fused")
+                and not group.get("decoupled_weight_decay", False) and not torch.is_tensor(group["lr"])
+                and not any(torch.is_tensor(b) for b in group["betas"])
+                and all(not torch.is_complex(p) for p in group["params"]))

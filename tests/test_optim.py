@@ -25,12 +25,9 @@ def _grads(step: int, params):
     return grads
 
 
-@pytest.mark.parametrize("options", [{}, {"eps": 1e-8}, {"momentum": 0.9}, {"centered": True}])
-def test_parameters_and_state_equal_torch_rmsprop_bit_for_bit(options):
-    ours_p, torch_p = _params(0), _params(0)
-    ours = RMSprop(ours_p, lr=1e-2, alpha=0.99, eps=options.pop("eps", 1e-5), **options)
-    theirs = torch.optim.RMSprop(torch_p, lr=1e-2, alpha=0.99, eps=ours.defaults["eps"], **options)
-    for step in range(25):
+def _step_side_by_side(ours, ours_p, theirs, torch_p, steps: int) -> None:
+    """Give both optimisers the same gradients for ``steps`` steps; parameters and state must stay equal bits."""
+    for step in range(steps):
         for params in (ours_p, torch_p):
             for p, g in zip(params, _grads(step, params), strict=True):
                 p.grad = None if g is None else g.clone()
@@ -41,7 +38,15 @@ def test_parameters_and_state_equal_torch_rmsprop_bit_for_bit(options):
     for a, b in zip(ours_p, torch_p, strict=True):
         for key, value in theirs.state[b].items():
             assert torch.equal(ours.state[a][key], value), key
-            assert ours.state[a][key].dtype == value.dtype
+            assert ours.state[a][key].dtype == value.dtype, key
+
+
+@pytest.mark.parametrize("options", [{}, {"eps": 1e-8}, {"momentum": 0.9}, {"centered": True}])
+def test_parameters_and_state_equal_torch_rmsprop_bit_for_bit(options):
+    ours_p, torch_p = _params(0), _params(0)
+    ours = RMSprop(ours_p, lr=1e-2, alpha=0.99, eps=options.pop("eps", 1e-5), **options)
+    theirs = torch.optim.RMSprop(torch_p, lr=1e-2, alpha=0.99, eps=ours.defaults["eps"], **options)
+    _step_side_by_side(ours, ours_p, theirs, torch_p, steps=25)
 
 
 def test_state_dicts_are_interchangeable_with_torch_rmsprop():
@@ -68,14 +73,4 @@ def test_adam_parameters_and_state_equal_torch_adam_bit_for_bit(options):
     ours_p, torch_p = _params(3), _params(3)
     options = {"lr": 1e-2, **options}
     ours, theirs = Adam(ours_p, **options), torch.optim.Adam(torch_p, **options)
-    for step in range(25):
-        for params in (ours_p, torch_p):
-            for p, g in zip(params, _grads(step, params), strict=True):
-                p.grad = None if g is None else g.clone()
-        ours.step()
-        theirs.step()
-        for a, b in zip(ours_p, torch_p, strict=True):
-            assert torch.equal(a, b), step
-    for a, b in zip(ours_p, torch_p, strict=True):
-        for key, value in theirs.state[b].items():
-            assert torch.equal(ours.state[a][key], value) and ours.state[a][key].dtype == value.dtype, key
+    _step_side_by_side(ours, ours_p, theirs, torch_p, steps=25)
