@@ -1,16 +1,18 @@
 """Collect the Mountain Hike fidelity study: one row per run, tables over seeds, curves with seed bands.
 
-    python benchmarks/mountain_hike_fidelity.py RUN_ROOT OUT
+    python benchmarks/mountain_hike_fidelity.py RUN_ROOT [RUN_ROOT ...] OUT
 
-Finds every run directory (config.json + metrics.jsonl) below ``RUN_ROOT`` and writes into ``OUT``:
+Finds every run directory (config.json + metrics.jsonl) below the ``RUN_ROOT``s and writes into ``OUT``:
 
 - ``results.csv``: one row per run: model, l, the options the study varies (noise vector, encoder BatchNorm,
-  cell, init, time limit, learning rate, encoding-loss weight), seed, steps, status, the final evaluation's
-  mean and standard error over episodes (``summary.json``'s ``eval``), the last logged training return, and
-  the belief diagnostics of the last metrics line (ESS before resampling, particle spread, transition std,
-  log-weight spread);
-- ``cells.csv`` and ``results.md``: per cell (every column but the seed), the mean and standard error over
-  seeds of the evaluation means, with the seeds' own figures;
+  cell, init, time limit, learning rate, encoding-loss weight), seed, the run's step budget and the steps it
+  reached, status, the final evaluation's mean and standard error over episodes (``summary.json``'s
+  ``eval``), the last logged training return, the belief diagnostics of the last metrics line (ESS before
+  resampling, particle spread, transition std, log-weight spread) and the same diagnostics averaged over the
+  final evaluation's steps (``eval_*``);
+- ``cells.csv`` and ``results.md``: per cell (every column but the seed; a learning rate or encoding-loss
+  weight is part of the cell's name where it differs from the model's preset value), the mean and standard
+  error over seeds of the evaluation means, with the seeds' own figures and the mean diagnostics;
 - ``curves.png``: training return against steps per cell, the mean over seeds with a band of one standard
   error;
 - ``runs/<cell>/s<seed>/``: each run's config.json, metrics.jsonl and summary.json (no checkpoints).
@@ -39,9 +41,13 @@ OPTION_COLUMNS = {
 }
 DEFAULTS = {"noise_vector": "independent", "encoder_batchnorm": "none", "cell": "pfgru", "init": "pytorch",
             "time_limit": "bootstrap"}
+# the preset's value per model for the options whose default depends on the model (A2C, the paper's rates)
+MODEL_DEFAULTS = {"lr": {"dvrl": 2e-4}, "encoding_loss_coef": {}}
+BASE_DEFAULTS = {"lr": 1e-4, "encoding_loss_coef": 0.1}
 DIAGNOSTICS = ("ess", "ess_before_resampling", "particle_spread", "transition_std", "logweight_spread")
-COLUMNS = ["model", "l", *OPTION_COLUMNS, "seed", "steps", "status", "eval_mean", "eval_se", "eval_episodes",
-           "train_return", *DIAGNOSTICS, "run_dir"]
+EVAL_DIAGNOSTICS = tuple(f"eval_{name}" for name in DIAGNOSTICS)
+COLUMNS = ["model", "l", *OPTION_COLUMNS, "seed", "budget", "steps", "status", "eval_mean", "eval_se",
+           "eval_episodes", "train_return", *DIAGNOSTICS, *EVAL_DIAGNOSTICS, "run_dir"]
 
 
 def _get(data: dict, path: tuple[str, ...]):
@@ -65,7 +71,7 @@ def read_run(path: Path) -> dict:
     last = lines[-1] if lines else {}
     ev = summary.get("eval") or {}
     row = {"model": _model_name(config), "l": _get(config, ("env", "options", "noise_length")),
-           "seed": config.get("seed"), "steps": last.get("step", 0), "status": summary.get("status", "running"),
+           "seed": config.get("seed"), "budget": config.get("total_steps"), "steps": last.get("step", 0), "status": summary.get("status", "running"),
            "eval_mean": ev.get("mean"), "eval_episodes": ev.get("episodes"),
            "eval_se": (ev["std"] / math.sqrt(ev["episodes"])) if ev.get("episodes") else None,
            "train_return": last.get("episode_return"), "run_dir": str(path)}
@@ -74,24 +80,51 @@ def read_run(path: Path) -> dict:
         row[name] = DEFAULTS.get(name) if value is None else value
     for name in DIAGNOSTICS:
         row[name] = last.get(name)
+        row[f"eval_{name}"] = ev.get(f"mean_{name}")
     row["_curve"] = ([m["step"] for m in lines if m.get("episode_return") is not None],
                      [m["episode_return"] for m in lines if m.get("episode_return") is not None])
     return row
 
 
 def cell_of(row: dict) -> tuple:
-    return (row["model"], row["l"], *(row[name] for name in OPTION_COLUMNS))
+    return (row["model"], row["l"], row["budget"], *(row[name] for name in OPTION_COLUMNS))
+
+
+def _default(option: str, model: str):
+    if option in DEFAULTS:
+        return DEFAULTS[option]
+    return MODEL_DEFAULTS[option].get(model, BASE_DEFAULTS[option])
 
 
 def cell_name(cell: tuple) -> str:
-    model, l_len, *options = cell
-    varied = [f"{k}={v}" for k, v in zip(OPTION_COLUMNS, options, strict=True)
-              if k in DEFAULTS and v != DEFAULTS[k]]
-    return f"{model} l={l_len}" + (" " + " ".join(varied) if varied else "")
+    model, l_len, budget, *options = cell
+    varied = [f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+              for k, v in zip(OPTION_COLUMNS, options, strict=True) if v != _default(k, model)
+              and not (k == "encoding_loss_coef" and model != "dvrl")]
+    steps = f" {budget / 1e6:g}M" if budget else ""
+    return f"{model} l={l_len}{steps}" + (" " + " ".join(varied) if varied else "")
+
+
+def _fmt_small(x) -> str:
+    return "" if x is None or not math.isfinite(x) else (f"{x:.1f}" if abs(x) >= 10 else f"{x:.3g}")
 
 
 def _fmt(x) -> str:
     return "" if x is None or (isinstance(x, float) and not math.isfinite(x)) else (f"{x:.1f}" if isinstance(x, float) else str(x))
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(values)) if values else None
+
+
+def _diagnostic(run: dict, name: str) -> float | None:
+    """The final evaluation's mean of a diagnostic, else the last training log's."""
+    value = run.get(f"eval_{name}")
+    return run.get(name) if value is None else value
+
+
+SHOWN_DIAGNOSTICS = ("ess_before_resampling", "particle_spread", "transition_std", "logweight_spread")
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -100,15 +133,17 @@ def summarise(rows: list[dict]) -> list[dict]:
         cells.setdefault(cell_of(row), []).append(row)
     out = []
     for cell, runs in sorted(cells.items(), key=lambda kv: cell_name(kv[0])):
+        runs = sorted(runs, key=lambda r: r["seed"])
         done = [r for r in runs if r["eval_mean"] is not None]
         means = np.array([r["eval_mean"] for r in done], float)
-        ess = [r["ess_before_resampling"] for r in runs if r["ess_before_resampling"] is not None]
-        out.append({"cell": cell_name(cell), "seeds": " ".join(str(r["seed"]) for r in sorted(runs, key=lambda r: r["seed"])),
-                    "evaluated": len(done), "eval_mean": float(means.mean()) if len(means) else None,
-                    "eval_se": float(means.std(ddof=1) / math.sqrt(len(means))) if len(means) > 1 else None,
-                    "per_seed": " / ".join(f"s{r['seed']}: {r['eval_mean']:.1f}" for r in sorted(done, key=lambda r: r["seed"])),
-                    "steps": " / ".join(str(r["steps"]) for r in sorted(runs, key=lambda r: r["seed"])),
-                    "ess_before_resampling": float(np.mean(ess)) if ess else None, "_runs": runs})
+        summary = {"cell": cell_name(cell), "seeds": " ".join(str(r["seed"]) for r in runs),
+                   "evaluated": len(done), "eval_mean": float(means.mean()) if len(means) else None,
+                   "eval_se": float(means.std(ddof=1) / math.sqrt(len(means))) if len(means) > 1 else None,
+                   "per_seed": " / ".join(f"s{r['seed']}: {r['eval_mean']:.1f}" for r in done),
+                   "steps": " / ".join(str(r["steps"]) for r in runs),
+                   "train_return": _mean(r["train_return"] for r in runs), "_runs": runs}
+        summary.update({name: _mean(_diagnostic(r, name) for r in runs) for name in SHOWN_DIAGNOSTICS})
+        out.append(summary)
     return out
 
 
@@ -126,17 +161,22 @@ def write(rows: list[dict], out: Path) -> None:
         writer.writeheader()
         writer.writerows(sorted(rows, key=lambda r: (cell_name(cell_of(r)), r["seed"])))
     cells = summarise(rows)
-    keys = ["cell", "seeds", "evaluated", "eval_mean", "eval_se", "per_seed", "steps", "ess_before_resampling"]
+    keys = ["cell", "seeds", "evaluated", "eval_mean", "eval_se", "per_seed", "steps", "train_return",
+            *SHOWN_DIAGNOSTICS]
     with open(out / "cells.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, keys, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(cells)
-    lines = ["| cell | seeds evaluated | eval mean ± s.e. over seeds | per seed | steps | ESS before resampling (last log) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| cell | seeds evaluated | eval mean ± s.e. over seeds | per seed | steps reached | last training "
+             "return | ESS before resampling | particle spread | transition std | log-weight spread |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for c in cells:
         se = f" ± {c['eval_se']:.1f}" if c["eval_se"] is not None else ""
+        diags = " | ".join(_fmt_small(c[name]) for name in SHOWN_DIAGNOSTICS)
         lines.append(f"| {c['cell']} | {c['evaluated']} of {len(c['_runs'])} | {_fmt(c['eval_mean'])}{se} | {c['per_seed']} | "
-                     f"{c['steps']} | {_fmt(c['ess_before_resampling'])} |")
+                     f"{c['steps']} | {_fmt(c['train_return'])} | {diags} |")
+    lines += ["", "Diagnostics: means over the cell's runs of the final evaluation's step averages (the last "
+              "training log's where a run has no evaluation); K = 30 particles."]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     _plot(cells, out / "curves.png")
     for row in rows:
@@ -178,12 +218,14 @@ def _plot(cells: list[dict], path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("root", type=Path, help="directory with the study's run directories below it")
+    parser.add_argument("roots", type=Path, nargs="+", metavar="RUN_ROOT",
+                        help="directories with the study's run directories below them")
     parser.add_argument("out", type=Path, help="output directory (its tables are rewritten)")
     args = parser.parse_args(argv)
-    runs = sorted(p.parent for p in args.root.rglob("metrics.jsonl") if (p.parent / "config.json").exists())
+    runs = sorted(p.parent for root in args.roots for p in root.rglob("metrics.jsonl")
+                  if (p.parent / "config.json").exists())
     if not runs:
-        print(f"mountain_hike_fidelity: no run directories below {args.root}", file=sys.stderr)
+        print(f"mountain_hike_fidelity: no run directories below {' '.join(map(str, args.roots))}", file=sys.stderr)
         return 2
     write([read_run(p) for p in runs], args.out)
     print(f"{len(runs)} runs -> {args.out}/results.csv, cells.csv, results.md, curves.png")

@@ -1,0 +1,76 @@
+"""benchmarks/mountain_hike_fidelity.py: one row per run, cells named by what differs from the preset, s.e. over seeds."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from dpfrl.experiments.presets import resolve
+from dpfrl.training.config import apply_overrides
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "mountain_hike_fidelity.py"
+
+
+@pytest.fixture(scope="module")
+def fidelity():
+    spec = importlib.util.spec_from_file_location("mountain_hike_fidelity", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(root: Path, name: str, model: str, seed: int, overrides: list[str], eval_mean: float | None,
+         eval_std: float = 20.0, ess: float = 29.0) -> None:
+    config = apply_overrides(resolve("mountain-hike-l100", model), [f"seed={seed}", "total_steps=1000000",
+                                                                    *overrides])
+    path = root / name
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps(dataclasses.asdict(config)))
+    lines = [{"step": 500_000, "episode_return": -300.0}, {"step": 1_000_000, "episode_return": -200.0 - seed,
+                                                           "ess_before_resampling": ess + 0.5}]
+    (path / "metrics.jsonl").write_text("\n".join(json.dumps(line) for line in lines) + "\n")
+    if eval_mean is not None:
+        ev = {"episodes": 200, "mean": eval_mean, "std": eval_std, "mean_ess_before_resampling": ess,
+              "mean_particle_spread": 0.01}
+        (path / "summary.json").write_text(json.dumps({"status": "finished", "eval": ev}))
+
+
+def test_rows_cells_and_standard_errors(tmp_path, fidelity):
+    root = tmp_path / "runs"
+    _run(root, "a", "dpfrl", 0, [], -150.0, ess=26.0)
+    _run(root, "b", "dpfrl", 1, [], -250.0, ess=28.0)
+    _run(root, "c", "dpfrl", 0, ["algo.lr=2e-4"], -120.0)
+    _run(root, "d", "dvrl", 0, [], -130.0)  # DVRL's preset rate is 2e-4: not a varied option
+    _run(root, "e", "gru", 0, ['env.options.noise_vector="shared"'], None)  # still running
+    out = tmp_path / "out"
+    assert fidelity.main([str(root), str(out)]) == 0
+
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert len(rows) == 5
+    first = next(r for r in rows if r["run_dir"].endswith("dpfrl_l-100_1M/s0"))
+    assert float(first["eval_se"]) == pytest.approx(20.0 / math.sqrt(200))
+    assert float(first["eval_ess_before_resampling"]) == 26.0 and float(first["ess_before_resampling"]) == 26.5
+    assert first["budget"] == "1000000" and first["steps"] == "1000000"
+
+    cells = {c["cell"]: c for c in csv.DictReader(open(out / "cells.csv"))}
+    assert set(cells) == {"dpfrl l=100 1M", "dpfrl l=100 1M lr=0.0002", "dvrl l=100 1M",
+                          "gru l=100 1M noise_vector=shared"}
+    paper = cells["dpfrl l=100 1M"]
+    assert float(paper["eval_mean"]) == -200.0
+    assert float(paper["eval_se"]) == pytest.approx(50.0)  # std of (-150, -250) / sqrt(2)
+    assert float(paper["ess_before_resampling"]) == 27.0  # the evaluations' means, not the training logs'
+    assert cells["gru l=100 1M noise_vector=shared"]["evaluated"] == "0"
+    assert float(cells["gru l=100 1M noise_vector=shared"]["train_return"]) == -200.0
+    assert (out / "curves.png").stat().st_size > 0
+    assert (out / "runs" / "dpfrl_l-100_1M_lr-0.0002" / "s0" / "metrics.jsonl").exists()
+
+
+def test_no_runs_is_an_error(tmp_path, fidelity, capsys):
+    assert fidelity.main([str(tmp_path), str(tmp_path / "out")]) == 2
+    assert "no run directories" in capsys.readouterr().err
