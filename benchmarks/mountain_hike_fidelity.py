@@ -71,7 +71,8 @@ def read_run(path: Path) -> dict:
     last = lines[-1] if lines else {}
     ev = summary.get("eval") or {}
     row = {"model": _model_name(config), "l": _get(config, ("env", "options", "noise_length")),
-           "seed": config.get("seed"), "budget": config.get("total_steps"), "steps": last.get("step", 0), "status": summary.get("status", "running"),
+           "seed": config.get("seed"), "budget": config.get("total_steps"), "steps": last.get("step", 0),
+           "status": summary.get("status", "running"),
            "eval_mean": ev.get("mean"), "eval_episodes": ev.get("episodes"),
            "eval_se": (ev["std"] / math.sqrt(ev["episodes"])) if ev.get("episodes") else None,
            "train_return": last.get("episode_return"), "run_dir": str(path)}
