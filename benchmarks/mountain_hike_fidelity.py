@@ -69,6 +69,8 @@ def read_run(path: Path) -> dict:
     lines = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines() if line.strip()]
     summary = json.loads((path / "summary.json").read_text()) if (path / "summary.json").exists() else {}
     last = lines[-1] if lines else {}
+    if summary.get("step") is not None and summary["step"] != last.get("step"):
+        summary = {}  # a finished run being extended: its summary belongs to the shorter budget
     ev = summary.get("eval") or {}
     row = {"model": _model_name(config), "l": _get(config, ("env", "options", "noise_length")),
            "seed": config.get("seed"), "budget": config.get("total_steps"), "steps": last.get("step", 0),

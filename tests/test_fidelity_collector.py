@@ -38,7 +38,7 @@ def _run(root: Path, name: str, model: str, seed: int, overrides: list[str], eva
     if eval_mean is not None:
         ev = {"episodes": 200, "mean": eval_mean, "std": eval_std, "mean_ess_before_resampling": ess,
               "mean_particle_spread": 0.01}
-        (path / "summary.json").write_text(json.dumps({"status": "finished", "eval": ev}))
+        (path / "summary.json").write_text(json.dumps({"status": "finished", "step": 1_000_000, "eval": ev}))
 
 
 def test_rows_cells_and_standard_errors(tmp_path, fidelity):
@@ -48,11 +48,14 @@ def test_rows_cells_and_standard_errors(tmp_path, fidelity):
     _run(root, "c", "dpfrl", 0, ["algo.lr=2e-4"], -120.0)
     _run(root, "d", "dvrl", 0, [], -130.0)  # DVRL's preset rate is 2e-4: not a varied option
     _run(root, "e", "gru", 0, ['env.options.noise_vector="shared"'], None)  # still running
+    _run(root, "f", "gru", 1, ['env.options.noise_vector="shared"'], -100.0)  # finished at 1M, now being extended
+    with open(root / "f" / "metrics.jsonl", "a") as handle:
+        handle.write(json.dumps({"step": 1_100_000, "episode_return": -190.0}) + "\n")
     out = tmp_path / "out"
     assert fidelity.main([str(root), str(out)]) == 0
 
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert len(rows) == 5
+    assert len(rows) == 6
     first = next(r for r in rows if r["run_dir"].endswith("dpfrl_l-100_1M/s0"))
     assert float(first["eval_se"]) == pytest.approx(20.0 / math.sqrt(200))
     assert float(first["eval_ess_before_resampling"]) == 26.0 and float(first["ess_before_resampling"]) == 26.5
@@ -65,8 +68,8 @@ def test_rows_cells_and_standard_errors(tmp_path, fidelity):
     assert float(paper["eval_mean"]) == -200.0
     assert float(paper["eval_se"]) == pytest.approx(50.0)  # std of (-150, -250) / sqrt(2)
     assert float(paper["ess_before_resampling"]) == 27.0  # the evaluations' means, not the training logs'
-    assert cells["gru l=100 1M noise_vector=shared"]["evaluated"] == "0"
-    assert float(cells["gru l=100 1M noise_vector=shared"]["train_return"]) == -200.0
+    assert cells["gru l=100 1M noise_vector=shared"]["evaluated"] == "0"  # neither has a final evaluation
+    assert float(cells["gru l=100 1M noise_vector=shared"]["train_return"]) == pytest.approx((-200.0 - 190.0) / 2)
     assert (out / "curves.png").stat().st_size > 0
     assert (out / "runs" / "dpfrl_l-100_1M_lr-0.0002" / "s0" / "metrics.jsonl").exists()
 
