@@ -10,8 +10,8 @@ Finds every run directory (config.json + metrics.jsonl) below the ``RUN_ROOT``s 
   ``eval``), the last logged training return, the belief diagnostics of the last metrics line (ESS before
   resampling, particle spread, transition std, log-weight spread) and the same diagnostics averaged over the
   final evaluation's steps (``eval_*``);
-- ``cells.csv`` and ``results.md``: per cell (every column but the seed; a learning rate or encoding-loss
-  weight is part of the cell's name where it differs from the model's preset value), the mean and standard
+- ``cells.csv`` and ``results.md``: per cell (every column but the seed; the cell is named by the options
+  whose values differ from the paper's ``mountain-hike-l<l>`` preset for that model), the mean and standard
   error over seeds of the evaluation means, with the seeds' own figures and the mean diagnostics;
 - ``curves.png``: training return against steps per cell, the mean over seeds with a band of one standard
   error;
@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import functools
 import json
 import math
 import shutil
@@ -39,11 +41,6 @@ OPTION_COLUMNS = {
     "lr": ("algo", "lr"),
     "encoding_loss_coef": ("algo", "encoding_loss_coef"),
 }
-DEFAULTS = {"noise_vector": "independent", "encoder_batchnorm": "none", "cell": "pfgru", "init": "pytorch",
-            "time_limit": "bootstrap"}
-# the preset's value per model for the options whose default depends on the model (A2C, the paper's rates)
-MODEL_DEFAULTS = {"lr": {"dvrl": 2e-4}, "encoding_loss_coef": {}}
-BASE_DEFAULTS = {"lr": 1e-4, "encoding_loss_coef": 0.1}
 DIAGNOSTICS = ("ess", "ess_before_resampling", "particle_spread", "transition_std", "logweight_spread")
 EVAL_DIAGNOSTICS = tuple(f"eval_{name}" for name in DIAGNOSTICS)
 COLUMNS = ["model", "l", *OPTION_COLUMNS, "seed", "budget", "steps", "status", "eval_mean", "eval_se",
@@ -56,6 +53,20 @@ def _get(data: dict, path: tuple[str, ...]):
             return None
         data = data[key]
     return data
+
+
+@functools.cache
+def _preset_value(option: str, model: str, l_len) -> object:
+    """The option's value in the paper's preset for this model and noise length (what a cell is named against)."""
+    from dpfrl.experiments.presets import resolve
+
+    config = dataclasses.asdict(resolve(f"mountain-hike-l{l_len if l_len is not None else 0}", model))
+    value = _get(config, OPTION_COLUMNS[option])
+    if value is None and option == "noise_vector":  # an env option the preset leaves to the env's default
+        from dpfrl.envs.mountain_hike import NOISE_VECTORS
+
+        value = NOISE_VECTORS[0]
+    return value
 
 
 def _model_name(config: dict) -> str:
@@ -80,7 +91,7 @@ def read_run(path: Path) -> dict:
            "train_return": last.get("episode_return"), "run_dir": str(path)}
     for name, key in OPTION_COLUMNS.items():
         value = _get(config, key)
-        row[name] = DEFAULTS.get(name) if value is None else value
+        row[name] = _preset_value(name, row["model"], row["l"]) if value is None else value
     for name in DIAGNOSTICS:
         row[name] = last.get(name)
         row[f"eval_{name}"] = ev.get(f"mean_{name}")
@@ -93,17 +104,10 @@ def cell_of(row: dict) -> tuple:
     return (row["model"], row["l"], row["budget"], *(row[name] for name in OPTION_COLUMNS))
 
 
-def _default(option: str, model: str):
-    if option in DEFAULTS:
-        return DEFAULTS[option]
-    return MODEL_DEFAULTS[option].get(model, BASE_DEFAULTS[option])
-
-
 def cell_name(cell: tuple) -> str:
     model, l_len, budget, *options = cell
     varied = [f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-              for k, v in zip(OPTION_COLUMNS, options, strict=True) if v != _default(k, model)
-              and not (k == "encoding_loss_coef" and model != "dvrl")]
+              for k, v in zip(OPTION_COLUMNS, options, strict=True) if v != _preset_value(k, model, l_len)]
     steps = f" {budget / 1e6:g}M" if budget else ""
     return f"{model} l={l_len}{steps}" + (" " + " ".join(varied) if varied else "")
 
