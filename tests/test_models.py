@@ -81,6 +81,7 @@ def test_models_are_configurations_of_the_shared_parts():
     ("dpfrl-grumerge", "model.belief.mgf_activation=relu", "summary 'mgf' only"),
     ("dpfrl", "model.belief.mgf_batchnorm=true", "mgf_activation 'relu' only"),
     ("dpfrl-generative", "model.belief.fobs_input=obs_action", "discriminative"),
+    ("dpfrl-generative", "model.belief.fobs_hidden=16", "discriminative"),
     ("ff", "model.action_encoding=16", "previous action"),
 ])
 def test_an_option_the_model_does_not_use_is_a_one_line_error(tmp_path, capsys, model, override, needle):

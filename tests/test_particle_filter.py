@@ -33,6 +33,7 @@ VARIANTS = [
     {"resample": False},
     {"num_particles": 1},
     {"fobs_input": "obs_action"},
+    {"fobs_hidden": 6},
 ]
 
 
@@ -257,3 +258,56 @@ def test_cuda_step_matches_shapes():
     g = torch.Generator(device="cuda").manual_seed(0)
     _, feats, _ = pf.unroll(pf.initial_belief(3), obs.cuda(), act.cuda(), torch.zeros(6, 3, dtype=torch.bool).cuda(), g)
     assert feats.is_cuda and torch.isfinite(feats).all()
+
+
+def _weight_ratio_after_obs_update(pf, hidden, obs_code):
+    """log w_0 - log w_1 after one f_obs update of a uniform belief with the given particles."""
+    belief = initial_belief(hidden.shape[0], hidden.shape[1], hidden.shape[2], dtype=hidden.dtype)
+    belief = pf.compatibility(belief, hidden, obs_code)
+    return belief.log_weights[:, 0] - belief.log_weights[:, 1]
+
+
+def test_linear_fobs_weight_ratios_do_not_depend_on_the_observation():
+    pf = make_filter()
+    g = torch.Generator().manual_seed(3)
+    hidden = torch.randn(1, 4, 8, generator=g, dtype=torch.float64).expand(5, 4, 8)
+    obs_codes = torch.randn(5, OBS, generator=g, dtype=torch.float64) * 10  # five very different observations
+    ratios = _weight_ratio_after_obs_update(pf, hidden, obs_codes)
+    torch.testing.assert_close(ratios, ratios[:1].expand(5), rtol=0, atol=1e-12)
+    w_h = pf.compatibility.h_proj.weight[0]  # the ratio is exp(W_h (h_0 - h_1)), nothing else
+    torch.testing.assert_close(ratios[0], (hidden[0, 0] - hidden[0, 1]) @ w_h)
+
+
+def test_mlp_fobs_matches_its_formula_and_lets_the_observation_move_the_weights():
+    pf = make_filter(fobs_hidden=6)
+    f = pf.compatibility
+    g = torch.Generator().manual_seed(3)
+    hidden = torch.randn(5, 4, 8, generator=g, dtype=torch.float64)
+    obs_code = torch.randn(5, OBS, generator=g, dtype=torch.float64)
+    got = f.log_compatibility(hidden, obs_code)
+    w1 = torch.cat([f.h_proj.weight, f.x_proj.weight], dim=1)  # W_1 on [h, enc(o)]
+    for b in range(5):
+        for k in range(4):
+            pre = w1 @ torch.cat([hidden[b, k], obs_code[b]]) + f.x_proj.bias
+            want = f.out.weight[0] @ torch.relu(pre) + f.out.bias[0]
+            torch.testing.assert_close(got[b, k], want)
+    same_particles = hidden[:1].expand(5, 4, 8)
+    ratios = _weight_ratio_after_obs_update(pf, same_particles, obs_code * 10)
+    assert (ratios - ratios[0]).abs().max() > 1e-3  # the same particles, weighted differently per observation
+
+
+def test_mlp_fobs_gets_gradients_in_every_layer():
+    pf = make_filter(fobs_hidden=6)
+    obs, act = inputs()
+    _, feats, _ = pf.unroll(pf.initial_belief(3), obs, act, torch.zeros(6, 3, dtype=torch.bool),
+                            torch.Generator().manual_seed(0))
+    feats.sum().backward()
+    for name in ("h_proj", "x_proj", "out"):
+        grad = getattr(pf.compatibility, name).weight.grad
+        assert grad is not None and grad.abs().sum() > 0, name
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True])
+def test_bad_fobs_hidden(value):
+    with pytest.raises(ValueError, match="model.belief.fobs_hidden: expected an integer >= 0"):
+        BeliefConfig(fobs_hidden=value)

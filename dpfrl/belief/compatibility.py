@@ -6,6 +6,12 @@ counterpart (the DPFRL-generative ablation, paper Sec. 4.5).
 non-negative compatibility. It is added to the previous log-weights and the sum is renormalised in log
 space. Nothing normalises it over observations: that is what makes it discriminative.
 
+A linear f_obs is additive in h and o, so the observation's term is the same for every particle and cancels
+in the normalisation: the ratio of two particles' weights, ``exp(W_h (h_i - h_j))``, does not depend on the
+observation. ``hidden_units = N > 0`` (beyond the paper, which leaves "more complex architectures" to future
+work) makes f_obs a one-hidden-layer MLP, ``log f_obs = w_2 . ReLU(W_1 [h, enc(o)] + b_1) + b_2``, in which h
+and o interact, so the observation can move the weights.
+
 The input is ``enc(o_t)`` as the paper states; the authors' later code also feeds the action encoding,
 which callers get by passing ``[enc(o_t), enc(a_{t-1})]`` as ``x`` with a matching ``input_size``.
 
@@ -34,16 +40,26 @@ COMPATIBILITIES = ("discriminative", "generative")
 
 
 class CompatibilityFunction(nn.Module):
-    """One linear layer on ``[h_t^i, x_t]`` giving log f_obs, ``[B, K]``."""
+    """log f_obs on ``[h_t^i, x_t]``, ``[B, K]``: one linear layer (``hidden_units=0``, the paper) or an MLP
+    with one ReLU layer of ``hidden_units`` units."""
 
-    def __init__(self, hidden_size: int, input_size: int):
+    def __init__(self, hidden_size: int, input_size: int, hidden_units: int = 0):
         super().__init__()
-        self.h_proj = nn.Linear(hidden_size, 1, bias=False)
-        self.x_proj = DeferredGradLinear(input_size, 1)  # holds b_o; gradients batched like the transition's
+        if isinstance(hidden_units, bool) or not isinstance(hidden_units, int) or hidden_units < 0:
+            raise ValueError(f"hidden_units: expected an integer >= 0, got {hidden_units!r}")
+        self.hidden_units = hidden_units
+        width = hidden_units or 1
+        # the first layer, split into its h part and its x part (with the bias), the latter shared over K
+        self.h_proj = nn.Linear(hidden_size, width, bias=False)
+        self.x_proj = DeferredGradLinear(input_size, width)  # gradients batched like the transition's
+        self.out = nn.Linear(hidden_units, 1) if hidden_units else None
 
     def log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """log f_obs for hidden ``[B, K, H]`` and per-env input ``x [B, D]``; the x part is shared over K."""
-        return self.h_proj(hidden).squeeze(-1) + self.x_proj(x)
+        pre = self.h_proj(hidden) + self.x_proj(x)[:, None, :]
+        if self.out is None:
+            return pre.squeeze(-1)
+        return self.out(torch.relu(pre)).squeeze(-1)
 
     def forward(self, belief: ParticleBelief, hidden: torch.Tensor, x: torch.Tensor,
                 obs: torch.Tensor | None = None) -> ParticleBelief:
@@ -74,10 +90,11 @@ class GenerativeCompatibility(nn.Module):
 
 
 def make_compatibility(kind: str, hidden_size: int, input_size: int, obs_shape: tuple[int, ...] | None = None,
-                       decoder_hidden: tuple[int, ...] = (64, 64)) -> nn.Module:
-    """The observation update named ``kind``: 'discriminative' (f_obs on ``x``) or 'generative' (p(o | h))."""
+                       decoder_hidden: tuple[int, ...] = (64, 64), hidden_units: int = 0) -> nn.Module:
+    """The observation update named ``kind``: 'discriminative' (f_obs on ``x``, linear or with
+    ``hidden_units`` ReLU units) or 'generative' (p(o | h))."""
     if kind == "discriminative":
-        return CompatibilityFunction(hidden_size, input_size)
+        return CompatibilityFunction(hidden_size, input_size, hidden_units)
     if kind == "generative":
         if obs_shape is None:
             raise ValueError("compatibility 'generative': needs the observation shape (obs_shape)")

@@ -90,6 +90,9 @@ class BeliefConfig:
     """Soft-resampling trade-off: q = alpha*w + (1-alpha)/K (paper: 0.9 Mountain Hike, 0.5 Atari)."""
     fobs_input: str = "obs"
     """Input of f_obs besides h: 'obs' = enc(o_t) (paper) or 'obs_action' = [enc(o_t), enc(a)] (later code)."""
+    fobs_hidden: int = 0
+    """Hidden ReLU units of f_obs: 0 = one linear layer (paper), whose weight ratios cannot depend on the
+    observation; N > 0 = a one-hidden-layer MLP on [h, enc(o)] (beyond the paper; dpfrl.belief.compatibility)."""
     compatibility: str = "discriminative"
     """Observation update: 'discriminative' f_obs (paper) or 'generative' log p(o | h) with a pixel-wise
     (feature-wise) Gaussian decoded from h (the DPFRL-generative ablation; trained by the RL loss only)."""
@@ -111,6 +114,9 @@ class BeliefConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"model.belief.{name}: expected an integer >= 1, got {value!r}")
+        if isinstance(self.fobs_hidden, bool) or not isinstance(self.fobs_hidden, int) or self.fobs_hidden < 0:
+            raise ValueError(f"model.belief.fobs_hidden: expected an integer >= 0 (0: the paper's linear f_obs), "
+                             f"got {self.fobs_hidden!r}")
         if not (isinstance(self.min_std, (int, float)) and math.isfinite(self.min_std) and self.min_std >= 0):
             raise ValueError(f"model.belief.min_std: expected a finite number >= 0, got {self.min_std!r}")
         check_alpha(self.alpha)
@@ -142,7 +148,8 @@ class ParticleFilter(nn.Module):
         )
         fobs_size = obs_size + (action_size if config.fobs_input == "obs_action" else 0)
         self.compatibility = make_compatibility(config.compatibility, config.hidden_size, fobs_size,
-                                                obs_shape=obs_shape, decoder_hidden=decoder_hidden)
+                                                obs_shape=obs_shape, decoder_hidden=decoder_hidden,
+                                                hidden_units=config.fobs_hidden)
         self.summary = BeliefSummary(
             config.summary,
             config.hidden_size,

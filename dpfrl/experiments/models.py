@@ -146,6 +146,7 @@ def inapplicable_options(model: ModelConfig) -> dict[str, str]:
             out["belief.alpha"] = "alpha applies with resample=true only"
         if b.compatibility != "discriminative":
             out["belief.fobs_input"] = "fobs_input applies to compatibility 'discriminative' only"
+            out["belief.fobs_hidden"] = "fobs_hidden applies to compatibility 'discriminative' only"
         if b.cell != "pfgru":
             out["belief.activation"] = ("activation applies to cell 'pfgru' only (pfgru-authors has ReLU after its "
                                         "BatchNorm over particle slots)" if b.cell == "pfgru-authors"
