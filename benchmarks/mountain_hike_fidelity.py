@@ -1,21 +1,24 @@
 """Collect the Mountain Hike fidelity study: one row per run, tables over seeds, curves with seed bands.
 
-    python benchmarks/mountain_hike_fidelity.py RUN_ROOT [RUN_ROOT ...] OUT
+    python benchmarks/mountain_hike_fidelity.py RUN_ROOT [RUN_ROOT ...] OUT [--previous RESULTS_CSV]
 
 Finds every run directory (config.json + metrics.jsonl) below the ``RUN_ROOT``s and writes into ``OUT``:
 
 - ``results.csv``: one row per run: model, l, the options the study varies (noise vector, encoder BatchNorm,
-  cell, init, time limit, learning rate, encoding-loss weight), seed, the run's step budget and the steps it
-  reached, status, the final evaluation's mean and standard error over episodes (``summary.json``'s
-  ``eval``), the last logged training return, the belief diagnostics of the last metrics line (ESS before
-  resampling, particle spread, transition std, log-weight spread) and the same diagnostics averaged over the
-  final evaluation's steps (``eval_*``);
+  cell, minimum transition std, f_obs hidden units, init, time limit, learning rate, encoding-loss weight),
+  seed, the run's step budget and the steps it reached, status, the final evaluation's mean and standard
+  error over episodes (``summary.json``'s ``eval``), the last logged training return, the belief
+  diagnostics of the last metrics line (ESS before resampling, particle spread, transition std, log-weight
+  spread) and the same diagnostics averaged over the final evaluation's steps (``eval_*``);
 - ``cells.csv`` and ``results.md``: per cell (every column but the seed; the cell is named by the options
   whose values differ from the paper's ``mountain-hike-l<l>`` preset for that model), the mean and standard
   error over seeds of the evaluation means, with the seeds' own figures and the mean diagnostics;
 - ``curves.png``: training return against steps per cell, the mean over seeds with a band of one standard
   error;
-- ``runs/<cell>/s<seed>/``: each run's config.json, metrics.jsonl and summary.json (no checkpoints).
+- ``per-run/<cell>/s<seed>/``: each run's config.json, metrics.jsonl and summary.json (no checkpoints).
+
+``--previous RESULTS_CSV`` carries over the rows of an earlier ``results.csv`` whose runs are not below the
+``RUN_ROOT``s (runs whose directories are gone): they enter the tables, not ``curves.png``.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ OPTION_COLUMNS = {
     "noise_vector": ("env", "options", "noise_vector"),
     "encoder_batchnorm": ("model", "encoder_batchnorm"),
     "cell": ("model", "belief", "cell"),
+    "min_std": ("model", "belief", "min_std"),
+    "fobs_hidden": ("model", "belief", "fobs_hidden"),
     "init": ("model", "init"),
     "time_limit": ("algo", "time_limit"),
     "lr": ("algo", "lr"),
@@ -100,6 +105,30 @@ def read_run(path: Path) -> dict:
     return row
 
 
+_NUMERIC = ("l", "seed", "budget", "steps", "lr", "encoding_loss_coef", "min_std", "fobs_hidden", "eval_mean",
+            "eval_se", "eval_episodes", "train_return", *DIAGNOSTICS, *EVAL_DIAGNOSTICS)
+
+
+def read_previous(path: Path) -> list[dict]:
+    """The rows of an earlier results.csv, typed as :func:`read_run` types them, without curves; a column
+    that file lacks takes the preset's value."""
+    rows = []
+    with open(path, newline="") as handle:
+        for raw in csv.DictReader(handle):
+            row: dict = {key: raw.get(key) for key in COLUMNS}
+            for key in _NUMERIC:
+                text = row.get(key)
+                row[key] = None if text in (None, "") else (int(float(text)) if key in ("l", "seed", "budget", "steps",
+                                                                                  "eval_episodes", "fobs_hidden")
+                                                             else float(text))
+            for name in OPTION_COLUMNS:
+                if row[name] is None:
+                    row[name] = _preset_value(name, row["model"], row["l"])
+            row["_curve"], row["_source"], row["run_dir"] = ([], []), None, ""  # its run files were not kept
+            rows.append(row)
+    return rows
+
+
 def cell_of(row: dict) -> tuple:
     return (row["model"], row["l"], row["budget"], *(row[name] for name in OPTION_COLUMNS))
 
@@ -155,14 +184,14 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 
 def _dest(row: dict) -> str:
-    return f"runs/{cell_name(cell_of(row)).replace(' ', '_').replace('=', '-')}/s{row['seed']}"
+    return f"per-run/{cell_name(cell_of(row)).replace(' ', '_').replace('=', '-')}/s{row['seed']}"
 
 
 def write(rows: list[dict], out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     for row in rows:
-        source, row["run_dir"] = Path(row["run_dir"]), _dest(row)  # the copy below, relative to OUT
-        row["_source"] = source
+        if "_source" not in row:  # a run read from its directory, copied below (its run_dir relative to OUT)
+            row["_source"], row["run_dir"] = Path(row["run_dir"]), _dest(row)
     with open(out / "results.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, COLUMNS, extrasaction="ignore")
         writer.writeheader()
@@ -186,12 +215,13 @@ def write(rows: list[dict], out: Path) -> None:
               "training log's where a run has no evaluation); K = 30 particles."]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     _plot(cells, out / "curves.png")
-    for row in rows:
+    for row in (r for r in rows if r["_source"] is not None):
         dest = out / row["run_dir"]
         dest.mkdir(parents=True, exist_ok=True)
         for name in ("config.json", "metrics.jsonl", "summary.json"):
-            if (row["_source"] / name).exists():
-                shutil.copyfile(row["_source"] / name, dest / name)
+            source = row["_source"] / name
+            if source.exists() and source.resolve() != (dest / name).resolve():  # OUT may be one of the roots
+                shutil.copyfile(source, dest / name)
 
 
 def _plot(cells: list[dict], path: Path) -> None:
@@ -228,14 +258,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("roots", type=Path, nargs="+", metavar="RUN_ROOT",
                         help="directories with the study's run directories below them")
     parser.add_argument("out", type=Path, help="output directory (its tables are rewritten)")
+    parser.add_argument("--previous", type=Path, metavar="RESULTS_CSV",
+                        help="an earlier results.csv whose rows for runs not found below the roots are kept")
     args = parser.parse_args(argv)
+    if args.previous is not None and not args.previous.is_file():
+        print(f"mountain_hike_fidelity: --previous {args.previous}: no such file; give an earlier results.csv",
+              file=sys.stderr)
+        return 2
     runs = sorted(p.parent for root in args.roots for p in root.rglob("metrics.jsonl")
                   if (p.parent / "config.json").exists())
-    if not runs:
+    if not runs and args.previous is None:
         print(f"mountain_hike_fidelity: no run directories below {' '.join(map(str, args.roots))}", file=sys.stderr)
         return 2
-    write([read_run(p) for p in runs], args.out)
-    print(f"{len(runs)} runs -> {args.out}/results.csv, cells.csv, results.md, curves.png")
+    rows = [read_run(p) for p in runs]
+    if args.previous is not None:
+        found = {(cell_of(r), r["seed"]) for r in rows}
+        kept = [r for r in read_previous(args.previous) if (cell_of(r), r["seed"]) not in found]
+        rows += kept
+        print(f"{len(kept)} rows kept from {args.previous}")
+    write(rows, args.out)
+    print(f"{len(rows)} runs -> {args.out}/results.csv, cells.csv, results.md, curves.png")
     return 0
 
 

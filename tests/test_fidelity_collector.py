@@ -71,7 +71,28 @@ def test_rows_cells_and_standard_errors(tmp_path, fidelity):
     assert cells["gru l=100 1M noise_vector=shared"]["evaluated"] == "0"  # neither has a final evaluation
     assert float(cells["gru l=100 1M noise_vector=shared"]["train_return"]) == pytest.approx((-200.0 - 190.0) / 2)
     assert (out / "curves.png").stat().st_size > 0
-    assert (out / "runs" / "dpfrl_l-100_1M_lr-0.0002" / "s0" / "metrics.jsonl").exists()
+    assert (out / "per-run" / "dpfrl_l-100_1M_lr-0.0002" / "s0" / "metrics.jsonl").exists()
+
+
+def test_previous_rows_are_kept_for_runs_that_are_gone(tmp_path, fidelity):
+    first, second = tmp_path / "first", tmp_path / "second"
+    _run(first, "a", "dpfrl", 0, [], -150.0)
+    _run(first, "b", "dpfrl", 1, ["model.belief.fobs_hidden=64"], -110.0)
+    _run(second, "c", "dpfrl", 1, [], -250.0)
+    _run(second, "d", "dpfrl", 1, ["model.belief.fobs_hidden=64"], -90.0)  # the same cell and seed as b, again
+    earlier = tmp_path / "earlier"
+    assert fidelity.main([str(first), str(earlier)]) == 0
+    out = tmp_path / "out"
+    assert fidelity.main([str(second), str(out), "--previous", str(earlier / "results.csv")]) == 0
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert len(rows) == 3  # a kept, b replaced by d, c new
+    kept = next(r for r in rows if r["seed"] == "0")
+    assert kept["run_dir"] == "" and float(kept["eval_mean"]) == -150.0
+    cells = {c["cell"]: c for c in csv.DictReader(open(out / "cells.csv"))}
+    assert float(cells["dpfrl l=100 1M"]["eval_mean"]) == -200.0  # the kept -150 and the new -250
+    assert cells["dpfrl l=100 1M fobs_hidden=64"]["per_seed"] == "s1: -90.0"
+    assert fidelity.main([str(out), str(out)]) == 0  # the output directory read back as a root
+    assert fidelity.main([str(second), str(out), "--previous", str(tmp_path / "missing.csv")]) == 2
 
 
 def test_no_runs_is_an_error(tmp_path, fidelity, capsys):
