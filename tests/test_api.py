@@ -303,6 +303,25 @@ def test_observation_normaliser_and_linear_lr(tmp_path):
     assert "obs_norm.mean" in trainer.model.state_dict()
 
 
+@pytest.mark.parametrize("schedule,factors", [("constant", [1.0, 1.0]), ("linear", [1.0, 0.5])])
+def test_clip_schedule(tmp_path, schedule, factors):
+    config = apply_overrides(resolve("generic", "gru"), ["total_steps=512", "torch_threads=1", "eval_episodes=0",
+                                                         f"algo.clip_schedule={schedule}"])
+    trainer = Trainer(config, tmp_path / "run", progress=False)
+    update, seen = trainer.algorithm.update, []
+
+    def recording_update(model, optimizer, window, algo, generator):
+        seen.append(algo.clip_range)
+        return update(model, optimizer, window, algo, generator)
+
+    trainer.algorithm.update = recording_update
+    for _ in range(2):
+        trainer.update(trainer.collect())
+        trainer.step += 256
+    assert seen == pytest.approx([0.2 * f for f in factors])
+    assert trainer.config.algo.clip_range == 0.2  # the config itself is unchanged
+
+
 def test_popgym_env_by_name(tmp_path):
     pytest.importorskip("popgym")
     run = dpfrl.train("popgym:PositionOnlyCartPoleEasy", model="gru", total_steps=512, run_dir=tmp_path / "run", **TINY)

@@ -41,6 +41,8 @@ def test_overrides_round_trip_and_types():
     ("algo.bptt_steps=7", "bptt_steps"),
     ("model.belief.hidden_size=8", "model.hidden_size"),
     ("model.belief.resample=1", "true or false"),
+    ('algo.clip_schedule="cosine"', "algo.clip_schedule: expected constant or linear"),
+    ("model.belief.fobs_hidden=-1", "model.belief.fobs_hidden"),
 ])
 def test_bad_overrides(override, needle):
     with pytest.raises(ConfigError, match=needle):

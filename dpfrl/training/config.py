@@ -104,6 +104,9 @@ class AlgoConfig:
     """PPO: GAE lambda."""
     clip_range: float = 0.2
     """PPO: ratio clip."""
+    clip_schedule: str = "constant"
+    """PPO: 'constant' or 'linear': ``clip_range * (1 - step / total_steps)`` before each update, as the
+    learning rate's schedule (rl-baselines3-zoo's ``clip_range: lin_0.2``)."""
     num_epochs: int = 4
     """PPO: epochs per rollout."""
     num_minibatches: int = 4
@@ -119,8 +122,9 @@ class AlgoConfig:
         _check(self.name in ALGORITHMS, f"algo.name: expected one of {', '.join(ALGORITHMS)}, got {self.name!r}")
         _check(self.time_limit in TIME_LIMITS,
                f"algo.time_limit: expected one of {', '.join(TIME_LIMITS)}, got {self.time_limit!r}")
-        _check(self.lr_schedule in ("constant", "linear"),
-               f"algo.lr_schedule: expected constant or linear, got {self.lr_schedule!r}")
+        for name in ("lr_schedule", "clip_schedule"):
+            _check(getattr(self, name) in ("constant", "linear"),
+                   f"algo.{name}: expected constant or linear, got {getattr(self, name)!r}")
         _check(self.optimizer in ("rmsprop", "adam"), f"algo.optimizer: expected rmsprop or adam, got {self.optimizer!r}")
         for name in ("num_envs", "num_steps", "bptt_steps", "num_epochs", "num_minibatches"):
             _check_int(f"algo.{name}", getattr(self, name), 1)

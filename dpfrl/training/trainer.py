@@ -9,6 +9,8 @@ the episode statistics and the counters.
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import signal
 import time
@@ -108,9 +110,12 @@ class Trainer:
     def update(self, rollout: Rollout) -> dict[str, float]:
         self.window.append(rollout)
         a = self.config.algo
+        remaining = max(1.0 - self.step / self.config.total_steps, 0.0)  # the linear schedules' factor
         if a.lr_schedule == "linear":
             for group in self.optimizer.param_groups:
-                group["lr"] = a.lr * max(1.0 - self.step / self.config.total_steps, 0.0)
+                group["lr"] = a.lr * remaining
+        if a.clip_schedule == "linear" and remaining > 0:
+            a = dataclasses.replace(a, clip_range=a.clip_range * remaining)
         terms = self.algorithm.update(self.model, self.optimizer, list(self.window), a, self.generator)
         self.model.update_obs_norm(rollout.obs)  # after the update, which re-ran the rollout with the old statistics
         self.updates += 1
