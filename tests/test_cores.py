@@ -188,3 +188,40 @@ def test_state_to_tensors_round_trip():
     assert all(torch.equal(a, b) for a, b in zip(as_tensors(back), as_tensors(state), strict=True))
     gru = advance(make_core("gru"))
     assert torch.equal(tensors_to_state(torch.zeros(0), state_to_tensors(gru)), gru)
+
+
+@pytest.mark.parametrize("kind", ["dpfrl", "gru"])
+@pytest.mark.parametrize("critic_gradient", ["core", "head"])
+def test_critic_gradient_routes_the_value_loss(kind, critic_gradient):
+    """'head' keeps the value loss out of the core and encoders (only the critic head learns from it);
+    the policy's loss still reaches them; values themselves are the same either way."""
+    env = make_vec_env("cue-memory", {"delay": 2}, 2, 0)
+    torch.manual_seed(0)
+    config = ModelConfig(kind=kind, hidden_size=8, action_encoding=4, obs_hidden=(8,), critic_gradient=critic_gradient,
+                         belief=BeliefConfig(hidden_size=8, num_particles=3, num_mgf_features=4))
+    model = ActorCritic(env.single_observation_space, env.single_action_space, config)
+    torch.manual_seed(0)
+    reference = ActorCritic(env.single_observation_space, env.single_action_space,
+                            ModelConfig(kind=kind, hidden_size=8, action_encoding=4, obs_hidden=(8,),
+                                        belief=config.belief))
+    obs = torch.as_tensor(env.reset(seed=0)[0])
+    starts = torch.ones(2, dtype=torch.bool)
+
+    def step(m):
+        return m.step(m.initial_state(2), obs, starts, m.draw_noise(2, torch.Generator().manual_seed(0)))
+
+    out = step(model)
+    torch.testing.assert_close(out.value, step(reference).value, rtol=0, atol=0)
+    out.value.sum().backward()
+    below = [p for name, p in model.named_parameters() if name.startswith(("core.", "obs_encoder.", "action_encoder."))]
+    reached = any(p.grad is not None and p.grad.abs().sum() > 0 for p in below)
+    assert reached == (critic_gradient == "core")
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.critic.parameters())
+    model.zero_grad(set_to_none=True)
+    step(model).dist.log_prob(torch.zeros(2, dtype=torch.long)).sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in below)  # the policy trains the core
+
+
+def test_bad_critic_gradient():
+    with pytest.raises(ValueError, match="model.critic_gradient: expected one of core, head"):
+        ModelConfig(critic_gradient="none")

@@ -69,6 +69,10 @@ class ModelConfig:
     init: str = "pytorch"
     """Weight initialisation: 'pytorch' (default) or 'authors' (the authors' code: kaiming-normal weights and
     zero biases on every linear and conv layer, the Gaussian mean layer's weights x 0.01). dpfrl.networks.init."""
+    critic_gradient: str = "core"
+    """Where the value loss's gradient goes: 'core' (default, the paper: into the critic head, the memory core
+    and the encoders) or 'head' (the critic reads the core's features detached, so only the policy's (and a
+    model's encoding) loss trains the core and encoders; beyond the paper)."""
     normalize_obs: bool = False
     """Normalise 1-D floating-point Box observations by their running mean and std (kept in the model and its
     checkpoint; updated by the trainer after each rollout's update); other observation spaces are left as they are."""
@@ -91,9 +95,13 @@ class ModelConfig:
             raise ValueError(f"model.obs_hidden: expected a non-empty list of integers >= 1, got {shown!r}")
         if not (isinstance(self.log_std_init, (int, float)) and math.isfinite(self.log_std_init)):
             raise ValueError(f"model.log_std_init: expected a finite number, got {self.log_std_init!r}")
-        for name, allowed in (("encoder_batchnorm", BATCHNORM_MODES), ("init", INITS)):
+        for name, allowed in (("encoder_batchnorm", BATCHNORM_MODES), ("init", INITS),
+                              ("critic_gradient", CRITIC_GRADIENTS)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"model.{name}: expected one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+
+
+CRITIC_GRADIENTS = ("core", "head")
 
 
 class PolicyState(NamedTuple):
@@ -173,8 +181,9 @@ class ActorCritic(nn.Module):
         obs_code = self.obs_encoder(obs)
         act_code = self.action_encoder(state.prev_action)
         core = self.core.step(state.core, obs_code, act_code, noise, obs)
+        critic_input = core.features.detach() if self.config.critic_gradient == "head" else core.features
         return StepOutput(PolicyState(core.state, state.prev_action), self._dist(core.features),
-                          self.critic(core.features).squeeze(-1), core.ess, core.encoding_loss, core.diagnostics)
+                          self.critic(critic_input).squeeze(-1), core.ess, core.encoding_loss, core.diagnostics)
 
     def update_obs_norm(self, obs: torch.Tensor) -> None:
         """Fold observations ``[..., *obs_shape]`` into the running normaliser (no-op without one)."""

@@ -10,7 +10,6 @@ the episode statistics and the counters.
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import signal
 import time
