@@ -5,7 +5,8 @@
 Finds every run directory (config.json + metrics.jsonl) below the ``RUN_ROOT``s and writes into ``OUT``:
 
 - ``results.csv``: one row per run: model, l, the options the study varies (noise vector, encoder BatchNorm,
-  cell, minimum transition std, f_obs hidden units, init, time limit, learning rate, encoding-loss weight),
+  cell, minimum transition std, f_obs hidden units, where the value gradient goes, init, time limit, learning
+  rate, encoding-loss weight, reward scale),
   seed, the run's step budget and the steps it reached, status, the final evaluation's mean and standard
   error over episodes (``summary.json``'s ``eval``), the last logged training return, the belief
   diagnostics of the last metrics line (ESS before resampling, particle spread, transition std, log-weight
@@ -41,10 +42,12 @@ OPTION_COLUMNS = {
     "cell": ("model", "belief", "cell"),
     "min_std": ("model", "belief", "min_std"),
     "fobs_hidden": ("model", "belief", "fobs_hidden"),
+    "critic_gradient": ("model", "critic_gradient"),
     "init": ("model", "init"),
     "time_limit": ("algo", "time_limit"),
     "lr": ("algo", "lr"),
     "encoding_loss_coef": ("algo", "encoding_loss_coef"),
+    "reward_scale": ("algo", "reward_scale"),
 }
 DIAGNOSTICS = ("ess", "ess_before_resampling", "particle_spread", "transition_std", "logweight_spread")
 EVAL_DIAGNOSTICS = tuple(f"eval_{name}" for name in DIAGNOSTICS)
@@ -105,8 +108,8 @@ def read_run(path: Path) -> dict:
     return row
 
 
-_NUMERIC = ("l", "seed", "budget", "steps", "lr", "encoding_loss_coef", "min_std", "fobs_hidden", "eval_mean",
-            "eval_se", "eval_episodes", "train_return", *DIAGNOSTICS, *EVAL_DIAGNOSTICS)
+_NUMERIC = ("l", "seed", "budget", "steps", "lr", "encoding_loss_coef", "reward_scale", "min_std", "fobs_hidden",
+            "eval_mean", "eval_se", "eval_episodes", "train_return", *DIAGNOSTICS, *EVAL_DIAGNOSTICS)
 
 
 def read_previous(path: Path) -> list[dict]:
