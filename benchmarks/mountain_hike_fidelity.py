@@ -6,11 +6,11 @@ Finds every run directory (config.json + metrics.jsonl) below the ``RUN_ROOT``s 
 
 - ``results.csv``: one row per run: model, l, the options the study varies (noise vector, encoder BatchNorm,
   cell, minimum transition std, f_obs hidden units, where the value gradient goes, init, time limit, learning
-  rate, encoding-loss weight, reward scale),
-  seed, the run's step budget and the steps it reached, status, the final evaluation's mean and standard
-  error over episodes (``summary.json``'s ``eval``), the last logged training return, the belief
-  diagnostics of the last metrics line (ESS before resampling, particle spread, transition std, log-weight
-  spread) and the same diagnostics averaged over the final evaluation's steps (``eval_*``);
+  rate, encoding-loss weight, reward scale), seed, the run's step budget and the steps it reached, status, the
+  final evaluation's mean and standard error over episodes (``summary.json``'s ``eval``), the last logged
+  training return, the belief diagnostics of the last metrics line (ESS before resampling, particle spread,
+  transition std, log-weight spread) and the same diagnostics averaged over the final evaluation's steps
+  (``eval_*``);
 - ``cells.csv`` and ``results.md``: per cell (every column but the seed; the cell is named by the options
   whose values differ from the paper's ``mountain-hike-l<l>`` preset for that model), the mean and standard
   error over seeds of the evaluation means, with the seeds' own figures and the mean diagnostics;
@@ -108,8 +108,9 @@ def read_run(path: Path) -> dict:
     return row
 
 
-_NUMERIC = ("l", "seed", "budget", "steps", "lr", "encoding_loss_coef", "reward_scale", "min_std", "fobs_hidden",
-            "eval_mean", "eval_se", "eval_episodes", "train_return", *DIAGNOSTICS, *EVAL_DIAGNOSTICS)
+_INTEGERS = ("l", "seed", "budget", "steps", "eval_episodes", "fobs_hidden")
+_FLOATS = ("lr", "encoding_loss_coef", "reward_scale", "min_std", "eval_mean", "eval_se", "train_return",
+           *DIAGNOSTICS, *EVAL_DIAGNOSTICS)
 
 
 def read_previous(path: Path) -> list[dict]:
@@ -119,11 +120,9 @@ def read_previous(path: Path) -> list[dict]:
     with open(path, newline="") as handle:
         for raw in csv.DictReader(handle):
             row: dict = {key: raw.get(key) for key in COLUMNS}
-            for key in _NUMERIC:
-                text = row.get(key)
-                row[key] = None if text in (None, "") else (int(float(text)) if key in ("l", "seed", "budget", "steps",
-                                                                                  "eval_episodes", "fobs_hidden")
-                                                             else float(text))
+            for key in (*_INTEGERS, *_FLOATS):
+                text = row[key]
+                row[key] = None if text in (None, "") else (int(float(text)) if key in _INTEGERS else float(text))
             for name in OPTION_COLUMNS:
                 if row[name] is None:
                     row[name] = _preset_value(name, row["model"], row["l"])

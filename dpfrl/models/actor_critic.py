@@ -38,6 +38,10 @@ from dpfrl.networks.running_norm import RunningNorm
 __all__ = ["ActorCritic", "ModelConfig", "PolicyState", "StepOutput"]
 
 
+CRITIC_GRADIENTS = ("core", "head")
+"""Where the value loss's gradient goes (``ModelConfig.critic_gradient``)."""
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Policy architecture (defaults: the paper's Atari sizes)."""
@@ -99,9 +103,6 @@ class ModelConfig:
                               ("critic_gradient", CRITIC_GRADIENTS)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"model.{name}: expected one of {', '.join(allowed)}, got {getattr(self, name)!r}")
-
-
-CRITIC_GRADIENTS = ("core", "head")
 
 
 class PolicyState(NamedTuple):
