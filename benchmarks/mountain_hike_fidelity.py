@@ -43,6 +43,7 @@ OPTION_COLUMNS = {
     "min_std": ("model", "belief", "min_std"),
     "fobs_hidden": ("model", "belief", "fobs_hidden"),
     "critic_gradient": ("model", "critic_gradient"),
+    "critic_core": ("model", "critic_core"),
     "init": ("model", "init"),
     "time_limit": ("algo", "time_limit"),
     "lr": ("algo", "lr"),

@@ -366,3 +366,34 @@ def test_normaliser_and_linear_schedule_resume_bit_for_bit(tmp_path):
     split = run(config, tmp_path / "split", resume=load_checkpoint(tmp_path / "split"))
     assert "obs_norm.mean" in full and float(full["obs_norm.count"]) > 100
     assert all(torch.equal(full[k], split[k]) for k in full)
+
+
+@pytest.mark.parametrize("algo", ["a2c", "ppo"])
+def test_critic_core_of_its_own_trains_and_resumes_bit_for_bit(tmp_path, algo):
+    """model.critic_core='gru': its memory is trained by the value loss, travels in the rollout state and the
+    checkpoint, and a run stopped half-way and resumed ends with the uninterrupted run's parameters."""
+    import dataclasses
+
+    from dpfrl.training.checkpoint import load_checkpoint
+    from tests.helpers import tiny_config
+
+    base = tiny_config("dpfrl", algo, total_steps=160, log_interval=40, checkpoint_interval=80)
+    config = dataclasses.replace(base, model=dataclasses.replace(base.model, critic_core="gru"))
+    full = Trainer(config, tmp_path / "full", progress=False)
+    start = {k: v.clone() for k, v in full.model.state_dict().items() if k.startswith("critic_memory.")}
+    full.train()
+    trained = torch.load(tmp_path / "full/checkpoints/last.pt", weights_only=True)["model"]
+    assert start and all(not torch.equal(trained[k], v) for k, v in start.items() if k.endswith("weight_hh"))
+    half = Trainer(config, tmp_path / "split", progress=False)
+    update = half.update
+
+    def update_then_stop(rollout):
+        terms = update(rollout)
+        half._stop = half.updates == 2
+        return terms
+
+    half.update = update_then_stop
+    assert half.train()["step"] == 2 * config.algo.num_envs * config.algo.num_steps
+    Trainer(config, tmp_path / "split", resume=load_checkpoint(tmp_path / "split"), progress=False).train()
+    split = torch.load(tmp_path / "split/checkpoints/last.pt", weights_only=True)["model"]
+    assert all(torch.equal(trained[k], split[k]) for k in trained)

@@ -43,6 +43,8 @@ def test_overrides_round_trip_and_types():
     ("model.belief.resample=1", "true or false"),
     ('algo.clip_schedule="cosine"', "algo.clip_schedule: expected constant or linear"),
     ("model.belief.fobs_hidden=-1", "model.belief.fobs_hidden"),
+    ('model.critic_core="lstm"', "model.critic_core: expected one of shared, gru"),
+    ('algo.grad_clip="actor"', "algo.grad_clip: expected one of global, separate"),
 ])
 def test_bad_overrides(override, needle):
     with pytest.raises(ConfigError, match=needle):

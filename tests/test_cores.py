@@ -119,14 +119,16 @@ def test_feed_forward_core_ignores_state_and_action():
     assert core.reset(state, torch.ones(B, dtype=torch.bool)) is state
 
 
-@pytest.mark.parametrize("kind", ["dpfrl", "gru", "ff"])
-def test_step_by_step_equals_evaluate_sequence(kind):
+@pytest.mark.parametrize(("kind", "critic_core"), [("dpfrl", "shared"), ("gru", "shared"), ("ff", "shared"),
+                                                   ("dpfrl", "gru"), ("ff", "gru")])
+def test_step_by_step_equals_evaluate_sequence(kind, critic_core):
     """Acting step by step (with episode starts and stored noise) and one evaluate_sequence call agree bit for
-    bit: both run the same per-step function."""
+    bit: both run the same per-step function (with the critic's own memory too)."""
     torch.manual_seed(0)
     env = make_vec_env("cue-memory", {"delay": 2}, 2, 0)
     model = ActorCritic(env.single_observation_space, env.single_action_space,
                         ModelConfig(kind=kind, hidden_size=8, action_encoding=4, obs_hidden=(8,),
+                                    critic_core=critic_core,
                                     belief=BeliefConfig(hidden_size=8, num_particles=3, num_mgf_features=4)))
     g = torch.Generator().manual_seed(3)
     obs, _ = env.reset(seed=0)
@@ -225,3 +227,90 @@ def test_critic_gradient_routes_the_value_loss(kind, critic_gradient):
 def test_bad_critic_gradient():
     with pytest.raises(ValueError, match="model.critic_gradient: expected one of core, head"):
         ModelConfig(critic_gradient="none")
+
+
+def critic_core_model(kind="dpfrl", critic_core="gru"):
+    env = make_vec_env("cue-memory", {"delay": 2}, 2, 0)
+    torch.manual_seed(0)
+    config = ModelConfig(kind=kind, hidden_size=8, action_encoding=4, obs_hidden=(8,), critic_core=critic_core,
+                         belief=BeliefConfig(hidden_size=8, num_particles=3, num_mgf_features=4))
+    return env, ActorCritic(env.single_observation_space, env.single_action_space, config)
+
+
+@pytest.mark.parametrize("kind", ["dpfrl", "gru"])
+def test_critic_core_of_its_own_routes_the_losses(kind):
+    """critic_core='gru': the value loss trains only the critic's memory and head, the policy's loss none of
+    them; the policy's distribution is the one the shared-critic model with the same parameters gives."""
+    env, model = critic_core_model(kind)
+    _, shared = critic_core_model(kind, "shared")
+    mine = {k for k in model.state_dict() if not k.startswith(("critic_memory.", "critic."))}
+    shared.load_state_dict({k: v for k, v in model.state_dict().items() if k in mine}, strict=False)
+    obs = torch.as_tensor(env.reset(seed=0)[0])
+    starts = torch.ones(2, dtype=torch.bool)
+
+    def step(m):  # two steps, so that the previous action's encoder is used
+        g = torch.Generator().manual_seed(0)
+        first = m.step(m.initial_state(2), obs, starts, m.draw_noise(2, g))
+        state = m.with_action(first.state, torch.ones(2, dtype=torch.long))
+        return m.step(state, obs + 1, ~starts, m.draw_noise(2, g))
+
+    out = step(model)
+    torch.testing.assert_close(out.dist.logits, step(shared).dist.logits, rtol=0, atol=0)
+    out.value.sum().backward()
+    for name, p in model.named_parameters():
+        grad = p.grad is not None and bool(p.grad.abs().sum() > 0)
+        assert grad == name.startswith(("critic_memory.", "critic.")), name
+    model.zero_grad(set_to_none=True)
+    step(model).dist.log_prob(torch.zeros(2, dtype=torch.long)).sum().backward()
+    assert all(p.grad is None for name, p in model.named_parameters() if name.startswith(("critic_memory.", "critic.")))
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.core.parameters())
+
+
+def test_critic_core_is_a_gru_over_its_own_encodings():
+    """Golden: the critic's state is GRUCell([enc_c(o_t), enc_c(a_{t-1})], h_{t-1}) with its own encoders,
+    the value is the head on that state, and an episode start resets it to zeros."""
+    env, model = critic_core_model("ff")
+    memory = model.critic_memory
+    g = torch.Generator().manual_seed(4)
+    state = model.initial_state(2)
+    assert torch.equal(state.critic, torch.zeros(2, 8))
+    h = torch.zeros(2, 8)
+    obs = torch.as_tensor(env.reset(seed=0)[0])
+    with torch.no_grad():
+        for t in range(3):
+            start = torch.tensor([t == 0, t == 2])
+            h = h * (~start).float()[:, None]
+            prev = state.prev_action * (~start).float()[:, None]
+            out = model.step(state, obs, start)
+            h = memory.core.cell(torch.cat([memory.obs_encoder(obs), memory.action_encoder(prev)], -1), h)
+            torch.testing.assert_close(out.state.critic, h, rtol=0, atol=0)
+            torch.testing.assert_close(out.value, model.critic(h).squeeze(-1), rtol=0, atol=0)
+            action = torch.randint(0, 2, (2,), generator=g)
+            state = model.with_action(out.state, action)
+            assert state.critic is out.state.critic
+            obs = obs + torch.randn(obs.shape, generator=g)
+    assert state.critic.abs().sum() > 0
+
+
+def test_critic_core_state_helpers():
+    """The critic's memory travels with the state (select, join, detach, flatten); a state without one
+    flattens to the same names as before the option existed."""
+    _, model = critic_core_model()
+    state = model.initial_state(3)
+    state = state._replace(critic=torch.arange(24.0).reshape(3, 8))
+    flat = state_to_tensors(state)
+    assert "critic.tensor" in flat
+    back = tensors_to_state(model.initial_state(3), flat)
+    assert torch.equal(back.critic, state.critic)
+    assert torch.equal(cat_envs([select_envs(state, slice(0, 1)), select_envs(state, slice(1, 3))]).critic,
+                       state.critic)
+    plain = policy_state()
+    assert plain.critic is None and "critic.tensor" not in state_to_tensors(plain)
+    assert tensors_to_state(plain, state_to_tensors(plain)).critic is None
+
+
+def test_bad_critic_core():
+    with pytest.raises(ValueError, match="model.critic_core: expected one of shared, gru"):
+        ModelConfig(critic_core="lstm")
+    with pytest.raises(ValueError, match="model.critic_gradient: only 'core' applies"):
+        ModelConfig(critic_core="gru", critic_gradient="head")

@@ -242,3 +242,39 @@ def test_retain_freed_memory_stops_page_faults_of_repeated_large_allocations():
     for _ in range(20):  # 16 MB each: without the settings, each one is a fresh mmap of 4,096 pages
         torch.ones(4 << 20).sum()
     assert resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before < 1000
+
+
+@pytest.mark.parametrize("critic_core", ["shared", "gru"])
+def test_separate_clip_bounds_each_group_and_spares_the_policy(critic_core):
+    """grad_clip='separate': the critic's own parameters and the rest are clipped to max_grad_norm each, so a
+    large value gradient leaves the policy's (small) gradient as it is; 'global' scales both by one factor."""
+    from dpfrl.envs.factory import make_vec_env
+    from dpfrl.models.actor_critic import ActorCritic, ModelConfig
+
+    env = make_vec_env("cue-memory", {"delay": 2}, 2, 0)
+    obs = torch.as_tensor(env.reset(seed=0)[0])
+
+    def grads(clip, max_norm):
+        torch.manual_seed(0)
+        model = ActorCritic(env.single_observation_space, env.single_action_space,
+                            ModelConfig(kind="gru", hidden_size=8, action_encoding=4, obs_hidden=(8,),
+                                        critic_core=critic_core))
+        out = model.step(model.initial_state(2), obs, torch.ones(2, dtype=torch.bool))
+        loss = 1e4 * out.value.square().sum() - 0.01 * out.dist.log_prob(torch.zeros(2, dtype=torch.long)).sum()
+        norm = apply_gradients(model, torch.optim.SGD(model.parameters(), lr=0.0), loss, max_norm, clip)
+        critic = {id(p) for p in model.critic_parameters()}
+        split = ([p.grad for p in model.parameters() if id(p) not in critic and p.grad is not None],
+                 [p.grad for p in model.parameters() if id(p) in critic])
+        return norm, [torch.linalg.vector_norm(torch.cat([g.flatten() for g in part])) for part in split], split
+
+    norm, (rest, critic), split = grads("separate", 0.5)
+    raw_norm, (raw_rest, raw_critic), raw = grads("global", 1e12)  # no clipping
+    assert norm == pytest.approx(raw_norm, rel=1e-5) and raw_critic > 1.0
+    assert critic == pytest.approx(0.5, rel=1e-4)
+    if critic_core == "gru":  # the rest holds the policy's gradient only: small, and not touched
+        assert raw_rest < 0.5 and all(torch.equal(a, b) for a, b in zip(split[0], raw[0], strict=True))
+    else:  # the shared core carries the value gradient too
+        assert raw_rest > 0.5 and rest == pytest.approx(0.5, rel=1e-4)
+    _, (rest_global, critic_global), _ = grads("global", 0.5)
+    assert float(torch.linalg.vector_norm(torch.stack([rest_global, critic_global]))) == pytest.approx(0.5, rel=1e-4)
+    assert float(rest_global / raw_rest) == pytest.approx(float(critic_global / raw_critic), rel=1e-4)

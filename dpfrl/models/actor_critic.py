@@ -27,7 +27,7 @@ from dpfrl.belief.noise import StepNoise
 from dpfrl.belief.particle_filter import BeliefConfig
 from dpfrl.envs.spaces import LayoutBox, flat_observation_space, observation_shape
 from dpfrl.errors import ConfigError
-from dpfrl.models.cores import CORES, CoreInputs
+from dpfrl.models.cores import CORES, CoreInputs, GRUCore
 from dpfrl.models.distributions import MultiCategorical
 from dpfrl.models.dvrl import DVRLConfig
 from dpfrl.networks.batchnorm import BATCHNORM_MODES
@@ -40,6 +40,9 @@ __all__ = ["ActorCritic", "ModelConfig", "PolicyState", "StepOutput"]
 
 CRITIC_GRADIENTS = ("core", "head")
 """Where the value loss's gradient goes (``ModelConfig.critic_gradient``)."""
+
+CRITIC_CORES = ("shared", "gru")
+"""What the critic reads (``ModelConfig.critic_core``)."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,11 @@ class ModelConfig:
     """Where the value loss's gradient goes: 'core' (default, the paper: into the critic head, the memory core
     and the encoders) or 'head' (the critic reads the core's features detached, so only the policy's (and a
     model's encoding) loss trains the core and encoders; beyond the paper)."""
+    critic_core: str = "shared"
+    """What the critic reads: 'shared' (default, the paper: the policy's memory core) or 'gru' (a memory of its
+    own: separate observation and action encoders and a GRU of size ``hidden_size``, as sb3-contrib's
+    RecurrentPPO with ``enable_critic_lstm``; the value loss then trains none of the policy's parameters; beyond
+    the paper)."""
     normalize_obs: bool = False
     """Normalise 1-D floating-point Box observations by their running mean and std (kept in the model and its
     checkpoint; updated by the trainer after each rollout's update); other observation spaces are left as they are."""
@@ -100,16 +108,21 @@ class ModelConfig:
         if not (isinstance(self.log_std_init, (int, float)) and math.isfinite(self.log_std_init)):
             raise ValueError(f"model.log_std_init: expected a finite number, got {self.log_std_init!r}")
         for name, allowed in (("encoder_batchnorm", BATCHNORM_MODES), ("init", INITS),
-                              ("critic_gradient", CRITIC_GRADIENTS)):
+                              ("critic_gradient", CRITIC_GRADIENTS), ("critic_core", CRITIC_CORES)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"model.{name}: expected one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if self.critic_core != "shared" and self.critic_gradient != "core":
+            raise ConfigError("model.critic_gradient: only 'core' applies with a critic_core of its own "
+                              f"({self.critic_core!r}); set model.critic_core='shared' to detach the shared core")
 
 
 class PolicyState(NamedTuple):
-    """Per-env recurrent state: the core's state and the previous action as the encoder reads it."""
+    """Per-env recurrent state: the core's state, the previous action as the encoder reads it, and the
+    critic's own memory (``[B, H]``; None when the critic reads the shared core)."""
 
     core: Any
     prev_action: torch.Tensor
+    critic: torch.Tensor | None = None
 
 
 class StepOutput(NamedTuple):
@@ -141,7 +154,9 @@ class ActorCritic(nn.Module):
         out = self.action_encoder.input_size
         hidden = config.head_hidden or config.hidden_size
         self.actor = _head(self.core.feature_size, hidden, out, gain=0.01)
-        self.critic = _head(self.core.feature_size, hidden, 1, gain=1.0)
+        self.critic_memory = CriticMemory(obs_space, action_space, config) if config.critic_core == "gru" else None
+        critic_in = self.critic_memory.feature_size if self.critic_memory is not None else self.core.feature_size
+        self.critic = _head(critic_in, hidden, 1, gain=1.0)
         if self.gaussian:
             self.log_std = nn.Parameter(torch.full((out,), float(config.log_std_init)))
         self._start = None
@@ -162,13 +177,15 @@ class ActorCritic(nn.Module):
     # ----- state -----
     def initial_state(self, num_envs: int) -> PolicyState:
         prev = torch.zeros(num_envs, self.action_encoder.input_size, device=self._device, dtype=self._dtype)
-        return PolicyState(self.core.initial_state(num_envs), prev)
+        critic = self.critic_memory.core.initial_state(num_envs) if self.critic_memory is not None else None
+        return PolicyState(self.core.initial_state(num_envs), prev, critic)
 
     def reset_state(self, state: PolicyState, episode_start: torch.Tensor) -> PolicyState:
-        """Initial belief and a zero previous action for the envs whose episode starts."""
+        """Initial belief, critic memory and a zero previous action for the envs whose episode starts."""
         mask = episode_start.to(device=self._device, dtype=torch.bool)
         prev = state.prev_action * (~mask).to(state.prev_action.dtype)[:, None]
-        return PolicyState(self.core.reset(state.core, mask), prev)
+        critic = self.critic_memory.core.reset(state.critic, mask) if self.critic_memory is not None else None
+        return PolicyState(self.core.reset(state.core, mask), prev, critic)
 
     def draw_noise(self, num_envs: int, generator: torch.Generator | None) -> StepNoise | None:
         return self.core.draw_noise(num_envs, self.log_std_ref, generator)
@@ -182,9 +199,19 @@ class ActorCritic(nn.Module):
         obs_code = self.obs_encoder(obs)
         act_code = self.action_encoder(state.prev_action)
         core = self.core.step(state.core, obs_code, act_code, noise, obs)
-        critic_input = core.features.detach() if self.config.critic_gradient == "head" else core.features
-        return StepOutput(PolicyState(core.state, state.prev_action), self._dist(core.features),
+        critic_state = None
+        if self.critic_memory is not None:
+            critic_state = self.critic_memory(state.critic, obs, state.prev_action)
+            critic_input = critic_state
+        else:
+            critic_input = core.features.detach() if self.config.critic_gradient == "head" else core.features
+        return StepOutput(PolicyState(core.state, state.prev_action, critic_state), self._dist(core.features),
                           self.critic(critic_input).squeeze(-1), core.ess, core.encoding_loss, core.diagnostics)
+
+    def critic_parameters(self) -> list[nn.Parameter]:
+        """The parameters only the critic uses: its head, and its own memory with ``critic_core='gru'``."""
+        memory = list(self.critic_memory.parameters()) if self.critic_memory is not None else []
+        return [*self.critic.parameters(), *memory]
 
     def update_obs_norm(self, obs: torch.Tensor) -> None:
         """Fold observations ``[..., *obs_shape]`` into the running normaliser (no-op without one)."""
@@ -192,7 +219,7 @@ class ActorCritic(nn.Module):
             self.obs_norm.update(obs)
 
     def with_action(self, state: PolicyState, action: torch.Tensor) -> PolicyState:
-        return PolicyState(state.core, self.action_encoder.as_vector(action))
+        return state._replace(prev_action=self.action_encoder.as_vector(action))
 
     def sample(self, dist, deterministic: bool, generator: torch.Generator | None = None) -> torch.Tensor:
         if self.categories:
@@ -284,6 +311,22 @@ class ActorCritic(nn.Module):
     @property
     def _dtype(self) -> torch.dtype:
         return self.critic[-1].weight.dtype
+
+
+class CriticMemory(nn.Module):
+    """The critic's own memory (``model.critic_core='gru'``): observation and action encoders and a GRU core,
+    sharing no parameter with the policy's. ``forward(h, obs, prev_action) -> h'`` (obs already normalised)."""
+
+    def __init__(self, obs_space: gym.Space, action_space: gym.Space, config: ModelConfig):
+        super().__init__()
+        self.obs_encoder = make_obs_encoder(obs_space, config.obs_hidden, config.image_size, config.encoder_batchnorm)
+        self.action_encoder = ActionEncoder(action_space, config.action_encoding, config.encoder_batchnorm)
+        self.core = GRUCore(config.hidden_size, self.obs_encoder.output_size, config.action_encoding)
+        self.feature_size = self.core.feature_size
+
+    def forward(self, state: torch.Tensor, obs: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        code = self.obs_encoder(obs), self.action_encoder(prev_action)
+        return self.core.step(state, *code, None).state
 
 
 def record_step(out_seq: dict[str, list[torch.Tensor]], model: ActorCritic, out: StepOutput, action) -> None:

@@ -1,6 +1,7 @@
 """Recurrent policy state as plain data: select, join, detach and flatten the states of a batch of envs.
 
-A state is a ``ParticleBelief``, a tensor, or a namedtuple of those (``PolicyState``), with envs on axis 0.
+A state is a ``ParticleBelief``, a tensor, or a namedtuple of those (``PolicyState``), with envs on axis 0; a
+namedtuple's field may be None (a part the policy does not have), which every function passes through.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ __all__ = ["cat_envs", "detach_state", "select_envs", "state_to_tensors", "tenso
 
 def select_envs(state: Any, index) -> Any:
     """The state of a subset of envs (works for beliefs, tensors and namedtuples of them)."""
+    if state is None:
+        return None
     if isinstance(state, ParticleBelief):
         return state.index_envs(index)
     if isinstance(state, torch.Tensor):
@@ -28,7 +31,7 @@ def select_envs(state: Any, index) -> Any:
 def cat_envs(states: list[Any]) -> Any:
     """The states of consecutive env groups joined on the env axis (the inverse of :func:`select_envs`)."""
     first = states[0]
-    if len(states) == 1:
+    if len(states) == 1 or first is None:
         return first
     if isinstance(first, ParticleBelief):
         return ParticleBelief(torch.cat([s.particles for s in states]), torch.cat([s.log_weights for s in states]))
@@ -40,6 +43,8 @@ def cat_envs(states: list[Any]) -> Any:
 
 
 def detach_state(state: Any) -> Any:
+    if state is None:
+        return None
     if isinstance(state, ParticleBelief):
         return state.detach()
     if isinstance(state, torch.Tensor):
@@ -49,6 +54,8 @@ def detach_state(state: Any) -> Any:
 
 def state_to_tensors(state: Any) -> dict[str, torch.Tensor]:
     """Flatten a state into named tensors (checkpoints load with ``weights_only=True``)."""
+    if state is None:
+        return {}
     if isinstance(state, ParticleBelief):
         return {"particles": state.particles, "log_weights": state.log_weights}
     if isinstance(state, torch.Tensor):
@@ -61,6 +68,8 @@ def state_to_tensors(state: Any) -> dict[str, torch.Tensor]:
 
 def tensors_to_state(template: Any, tensors: dict[str, torch.Tensor]) -> Any:
     """Inverse of :func:`state_to_tensors`, shaped like ``template``."""
+    if template is None:
+        return None
     if isinstance(template, ParticleBelief):
         return ParticleBelief(tensors["particles"], tensors["log_weights"])
     if isinstance(template, torch.Tensor):

@@ -66,7 +66,7 @@ class A2C(Algorithm):
         with frozen_running_stats(model):
             loss, terms = a2c_loss(model, window, cfg, graph=window[-1].graph)
         window[-1].graph = None
-        terms["grad_norm"] = apply_gradients(model, optimizer, loss, cfg.max_grad_norm)
+        terms["grad_norm"] = apply_gradients(model, optimizer, loss, cfg.max_grad_norm, cfg.grad_clip)
         return terms
 
 

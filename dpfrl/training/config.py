@@ -18,6 +18,7 @@ from dpfrl.envs.wrappers import check_wrapper_spec
 from dpfrl.errors import ConfigError
 from dpfrl.models.actor_critic import ModelConfig
 from dpfrl.training.algorithms import ALGORITHMS
+from dpfrl.training.losses import GRAD_CLIPS
 from dpfrl.training.returns import TIME_LIMITS
 
 __all__ = ["AlgoConfig", "EnvConfig", "TrainConfig", "apply_overrides", "config_from_dict"]
@@ -84,7 +85,11 @@ class AlgoConfig:
     eps: float = 1e-5
     """Optimizer epsilon."""
     max_grad_norm: float = 0.5
-    """Global gradient-norm clip."""
+    """Gradient-norm clip."""
+    grad_clip: str = "global"
+    """'global' (paper): clip the norm of all gradients together to max_grad_norm; 'separate': clip the critic's
+    own parameters (its head, and its memory with model.critic_core='gru') and all the others each to
+    max_grad_norm, so that a large value gradient does not shrink the policy's step (beyond the paper)."""
     value_coef: float = 0.5
     """lambda_V, weight of the value loss."""
     entropy_coef: float = 0.01
@@ -120,6 +125,8 @@ class AlgoConfig:
 
     def __post_init__(self) -> None:
         _check(self.name in ALGORITHMS, f"algo.name: expected one of {', '.join(ALGORITHMS)}, got {self.name!r}")
+        _check(self.grad_clip in GRAD_CLIPS,
+               f"algo.grad_clip: expected one of {', '.join(GRAD_CLIPS)}, got {self.grad_clip!r}")
         _check(self.time_limit in TIME_LIMITS,
                f"algo.time_limit: expected one of {', '.join(TIME_LIMITS)}, got {self.time_limit!r}")
         for name in ("lr_schedule", "clip_schedule"):

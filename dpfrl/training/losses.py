@@ -8,21 +8,32 @@ import torch
 
 from dpfrl.errors import NonFiniteError
 
-__all__ = ["all_finite", "apply_gradients", "check_finite_state", "largest_magnitude", "masked_mean"]
+GRAD_CLIPS = ("global", "separate")
+"""How the gradient norm is clipped (``AlgoConfig.grad_clip``)."""
+
+__all__ = ["GRAD_CLIPS", "all_finite", "apply_gradients", "check_finite_state", "largest_magnitude", "masked_mean"]
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-def apply_gradients(model, optimizer, loss: torch.Tensor, max_grad_norm: float) -> float:
-    """Backward, clip the global norm, step; raise NonFiniteError on NaN/inf: in the loss or the gradient norm
+def apply_gradients(model, optimizer, loss: torch.Tensor, max_grad_norm: float, grad_clip: str = "global") -> float:
+    """Backward, clip, step; returns the gradient's norm before clipping. ``grad_clip='global'`` clips the norm
+    of all gradients together; 'separate' clips the critic's own parameters (``model.critic_parameters()``) and
+    the rest each to ``max_grad_norm``. Raises NonFiniteError on NaN/inf: in the loss or the gradient norm
     (before stepping), or in the parameters or optimiser state after the step."""
     if not torch.isfinite(loss):
         raise NonFiniteError(f"non-finite loss ({float(loss.detach())})")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_grad_norm)
+    if grad_clip == "separate":
+        critic = {id(p) for p in model.critic_parameters()}
+        groups = ([p for p in model.parameters() if id(p) not in critic], list(model.critic_parameters()))
+        norms = [torch.nn.utils.clip_grad_norm_(group, max_grad_norm) for group in groups]
+        grad_norm = torch.linalg.vector_norm(torch.stack(norms))
+    else:
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_grad_norm)
     if not torch.isfinite(grad_norm):
         raise NonFiniteError(f"non-finite gradient norm ({float(grad_norm)})")
     optimizer.step()

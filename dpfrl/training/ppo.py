@@ -34,7 +34,7 @@ def ppo_update(model: ActorCritic, optimizer, rollout: Rollout, cfg: AlgoConfig,
         perm = torch.randperm(r.rewards.shape[1], generator=generator, device=generator.device)
         for envs in perm.chunk(cfg.num_minibatches):
             loss, terms = _minibatch_loss(model, r, envs, advantages, returns, mask, cfg)
-            terms["grad_norm"] = apply_gradients(model, optimizer, loss, cfg.max_grad_norm)
+            terms["grad_norm"] = apply_gradients(model, optimizer, loss, cfg.max_grad_norm, cfg.grad_clip)
             for k, v in terms.items():
                 totals[k] = totals.get(k, 0.0) + v
             count += 1
