@@ -44,6 +44,7 @@ OPTION_COLUMNS = {
     "fobs_hidden": ("model", "belief", "fobs_hidden"),
     "critic_gradient": ("model", "critic_gradient"),
     "critic_core": ("model", "critic_core"),
+    "grad_clip": ("algo", "grad_clip"),
     "init": ("model", "init"),
     "time_limit": ("algo", "time_limit"),
     "lr": ("algo", "lr"),
