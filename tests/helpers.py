@@ -17,3 +17,20 @@ def tiny_config(kind: str = "dpfrl", algo: str = "a2c", env: str = "mountain-hik
     )
     fields.update(overrides)
     return TrainConfig(**fields)
+
+
+def train_stopped_after(config: TrainConfig, run_dir, updates: int = 2) -> dict:
+    """Train ``config`` in ``run_dir`` and stop after ``updates`` updates, as SIGINT would (a checkpoint is
+    written); returns the trainer's summary."""
+    from dpfrl.training.trainer import Trainer
+
+    trainer = Trainer(config, run_dir, progress=False)
+    update = trainer.update
+
+    def update_then_stop(rollout):
+        terms = update(rollout)
+        trainer._stop = trainer.updates == updates
+        return terms
+
+    trainer.update = update_then_stop
+    return trainer.train()

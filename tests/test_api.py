@@ -375,7 +375,7 @@ def test_critic_core_of_its_own_trains_and_resumes_bit_for_bit(tmp_path, algo):
     import dataclasses
 
     from dpfrl.training.checkpoint import load_checkpoint
-    from tests.helpers import tiny_config
+    from tests.helpers import tiny_config, train_stopped_after
 
     base = tiny_config("dpfrl", algo, total_steps=160, log_interval=40, checkpoint_interval=80)
     config = dataclasses.replace(base, model=dataclasses.replace(base.model, critic_core="gru"))
@@ -384,16 +384,7 @@ def test_critic_core_of_its_own_trains_and_resumes_bit_for_bit(tmp_path, algo):
     full.train()
     trained = torch.load(tmp_path / "full/checkpoints/last.pt", weights_only=True)["model"]
     assert start and all(not torch.equal(trained[k], v) for k, v in start.items() if k.endswith("weight_hh"))
-    half = Trainer(config, tmp_path / "split", progress=False)
-    update = half.update
-
-    def update_then_stop(rollout):
-        terms = update(rollout)
-        half._stop = half.updates == 2
-        return terms
-
-    half.update = update_then_stop
-    assert half.train()["step"] == 2 * config.algo.num_envs * config.algo.num_steps
+    assert train_stopped_after(config, tmp_path / "split")["step"] == 2 * config.algo.num_envs * config.algo.num_steps
     Trainer(config, tmp_path / "split", resume=load_checkpoint(tmp_path / "split"), progress=False).train()
     split = torch.load(tmp_path / "split/checkpoints/last.pt", weights_only=True)["model"]
     assert all(torch.equal(trained[k], split[k]) for k in trained)

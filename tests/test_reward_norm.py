@@ -11,7 +11,7 @@ from dpfrl.training.checkpoint import load_checkpoint
 from dpfrl.training.config import AlgoConfig, ConfigError
 from dpfrl.training.reward_norm import RewardNormalizer
 from dpfrl.training.trainer import Trainer
-from tests.helpers import tiny_config
+from tests.helpers import tiny_config, train_stopped_after
 
 
 def direct(rewards: np.ndarray, dones: np.ndarray, gamma: float) -> np.ndarray:
@@ -77,16 +77,7 @@ def test_statistics_resume_bit_for_bit(tmp_path):
     config = dataclasses.replace(base, algo=dataclasses.replace(base.algo, normalize_reward=True))
     full = Trainer(config, tmp_path / "full", progress=False)
     full.train()
-    half = Trainer(config, tmp_path / "split", progress=False)
-    update = half.update
-
-    def update_then_stop(rollout):
-        terms = update(rollout)
-        half._stop = half.updates == 2
-        return terms
-
-    half.update = update_then_stop
-    assert half.train()["step"] == 64
+    assert train_stopped_after(config, tmp_path / "split")["step"] == 64
     split = Trainer(config, tmp_path / "split", resume=load_checkpoint(tmp_path / "split"), progress=False)
     split.train()
     a, b = load_checkpoint(tmp_path / "full"), load_checkpoint(tmp_path / "split")
