@@ -234,7 +234,7 @@ def _plot(cells: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 5.5))
+    fig, ax = plt.subplots(figsize=(9, 6))
     for c in cells:
         curves = [r["_curve"] for r in c["_runs"] if r["_curve"][0]]
         if not curves:
@@ -251,9 +251,9 @@ def _plot(cells: list[dict], path: Path) -> None:
     ax.set_xlabel("agent steps")
     ax.set_ylabel("training return (mean of the last 100 episodes)")
     ax.set_ylim(-700, -50)  # diverging runs leave the plot below -700
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below: the curves stay visible
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
