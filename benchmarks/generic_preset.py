@@ -4,8 +4,8 @@
                                         [--run-dir DIR] [--json out.jsonl]
 
 One JSON line: env, model, seed, overrides, training steps, training wall-clock (s), the last training
-window's mean episode return, and the evaluation (20 episodes by default, deterministic actions, fresh
-beliefs, evaluation seed 12345). ``torch_threads=1`` unless overridden.
+window's mean episode return, and the evaluation (20 episodes by default, fresh beliefs, evaluation seed 12345),
+once with deterministic actions and once with sampled ones. ``torch_threads=1`` unless overridden.
 """
 
 from __future__ import annotations
@@ -44,10 +44,13 @@ def main(argv: list[str] | None = None) -> int:
     trainer = Trainer(config, run_dir, progress=False)
     summary = trainer.train()
     train_s = time.perf_counter() - start
-    result = evaluate(trainer.model.eval(), config, config.eval_episodes or 20)
+    episodes = config.eval_episodes or 20
+    result = evaluate(trainer.model.eval(), config, episodes)
+    sampled = evaluate(trainer.model, config, episodes, deterministic=False)
     line = {"env": args.env, "model": args.model, "seed": args.seed, "overrides": args.overrides,
             "steps": summary["step"], "train_wall_s": round(train_s, 1), "train_return": summary["episode_return"],
             "eval_mean": result["mean"], "eval_std": result["std"], "eval_episodes": result["episodes"],
+            "eval_sampled_mean": sampled["mean"], "eval_sampled_std": sampled["std"],
             "run_dir": str(run_dir)}
     text = json.dumps(line)
     print(text, flush=True)
