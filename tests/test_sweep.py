@@ -298,3 +298,25 @@ def test_report_names_generic_runs_by_env_and_gives_popgym_mmer(tmp_path):
     first = per_run[("gym:popgym-RepeatPreviousEasy-v0", "0")]
     assert (float(first["eval_mean"]), float(first["eval_episodes"]), float(first["wall_time_s"])) == (0.75, 20, 12.5)
     assert per_run[("gym:popgym-RepeatPreviousEasy-v0", "1")]["eval_mean"] == ""  # no summary.json
+
+
+def test_report_legend_stays_off_the_curves_when_long():
+    """A short legend sits inside the axes; many or long labels go below the figure instead."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dpfrl.experiments.report import _legend
+
+    for labels, inside in ((["dpfrl (n=3)", "gru (n=3)"], True), ([f"run {i}" for i in range(4)], False),
+                           (["dpfrl [" + "model.critic_core=\"gru\", " * 3 + "]"], False)):
+        fig, ax = plt.subplots()
+        for label in labels:
+            ax.plot([0, 1], [0, 1], label=label)
+        _legend(fig, ax, 8)
+        assert (ax.get_legend() is not None) == inside
+        assert (len(fig.legends) == 1) != inside
+        shown = (ax.get_legend() or fig.legends[0]).get_texts()
+        assert [t.get_text() for t in shown] == labels
+        plt.close(fig)

@@ -468,8 +468,21 @@ def _save(fig, base: Path) -> list[Path]:
     paths = [base.with_suffix(".png"), base.with_suffix(".svg")]
     fig.tight_layout()
     for path in paths:
-        fig.savefig(path, dpi=120)
+        fig.savefig(path, dpi=120, bbox_inches="tight")  # "tight" keeps a legend placed below the axes
     return paths
+
+
+def _legend(fig, ax, fontsize: int) -> None:
+    """The legend inside ``ax`` when it is short (up to 3 entries of up to 40 characters), else below the figure,
+    so that long run labels never cover the curves."""
+    handles, labels = ax.get_legend_handles_labels()
+    if not handles:
+        return
+    if len(labels) <= 3 and max(map(len, labels)) <= 40:
+        ax.legend(fontsize=fontsize, loc="best")
+    else:
+        fig.legend(handles, labels, fontsize=fontsize, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=1,
+                   frameon=False)
 
 
 def plot_curves(groups: list[Group], out: Path) -> list[Path]:
@@ -503,8 +516,7 @@ def plot_curves(groups: list[Group], out: Path) -> list[Path]:
             ax.set_ylabel("episode return (mean over seeds ± s.e.)")
             ax.set_title(task)
             ax.grid(alpha=0.3)
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=8, loc="best")
+            _legend(fig, ax, 8)
             written += _save(fig, out / "curves" / _slug(task))
         finally:
             plt.close(fig)
@@ -542,8 +554,7 @@ def plot_belief_curves(groups: list[Group], out: Path) -> list[Path]:
                 ax.set_title(metric, fontsize=9)
                 ax.set_xlabel("agent steps")
                 ax.grid(alpha=0.3)
-            if axes[0][0].get_legend_handles_labels()[0]:
-                axes[0][0].legend(fontsize=7, loc="best")
+            _legend(fig, axes[0][0], 7)
             fig.suptitle(f"{task}: belief", fontsize=10)
             written += _save(fig, out / "curves" / f"{_slug(task)}_belief")
         finally:
