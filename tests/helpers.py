@@ -1,4 +1,7 @@
-"""Small configs shared by the tests."""
+"""Small configs shared by the tests, and a loader for the scripts under benchmarks/."""
+
+import importlib.util
+from pathlib import Path
 
 from dpfrl.belief.particle_filter import BeliefConfig
 from dpfrl.models.actor_critic import ModelConfig
@@ -34,3 +37,12 @@ def train_stopped_after(config: TrainConfig, run_dir, updates: int = 2) -> dict:
 
     trainer.update = update_then_stop
     return trainer.train()
+
+
+def load_benchmark(name: str):
+    """The module of ``benchmarks/<name>.py`` (the scripts are not a package)."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 
 import dpfrl
+from tests.helpers import load_benchmark
 
 
 def _load():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "cartpole_failure.py"
-    spec = importlib.util.spec_from_file_location("cartpole_failure", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("cartpole_failure")
 
 
 def test_end_causes():

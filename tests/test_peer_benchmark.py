@@ -1,20 +1,16 @@
 """benchmarks/peer_recurrent_ppo.py: both sides measured in turns (needs the `peers` extra; slow)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
+
+from tests.helpers import load_benchmark
 
 pytestmark = pytest.mark.slow
 
 
 def _load():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "peer_recurrent_ppo.py"
-    spec = importlib.util.spec_from_file_location("peer_recurrent_ppo", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("peer_recurrent_ppo")
 
 
 def test_peer_benchmark_takes_turns_and_writes_both_figures(tmp_path):

@@ -2,21 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
+
+from tests.helpers import load_benchmark
 
 pytestmark = pytest.mark.slow
 
 
 def _load():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "peer_pomdp.py"
-    spec = importlib.util.spec_from_file_location("peer_pomdp", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("peer_pomdp")
 
 
 def test_schedules_follow_the_zoo():
