@@ -3,11 +3,14 @@ RecurrentPPO with rl-baselines3-zoo's ppo_lstm settings, in one invocation.
 
     python benchmarks/peer_pomdp.py --env CartPoleNoVel-v1 --seeds 0,1,2 --steps 100000 [--eval-episodes 20]
                                     [--models recurrent-ppo,gru,dpfrl] [--threads 1] [--json out.json]
+                                    [--set algo.gamma=0.98 ...]
 
 For each seed the models take turns (``--models`` order), so a machine whose speed drifts weighs them alike.
 Ours: ``dpfrl.train(env, model, total_steps=--steps, seed)`` with the ``generic`` preset, then the same
 evaluation protocol as the peer's below (``--eval-episodes`` deterministic episodes with fresh beliefs, on an
 env seeded apart from training: our evaluation seed 12345), with training and evaluation wall-clock.
+``--set KEY=VALUE`` (repeatable, VALUE in JSON as for ``dpfrl train --set``) changes the preset for our models
+only, e.g. ``--set algo.gamma=0.98``.
 
 For each seed: train ``RecurrentPPO("MlpLstmPolicy")`` for ``--steps`` env steps (summed over envs) on the
 env id (``CartPoleNoVel-v1`` or ``PendulumNoVel-v1``, registered by :mod:`dpfrl.envs`, which this script
@@ -157,8 +160,10 @@ def run_recurrent_ppo(env_id: str, seed: int, total_steps: int, eval_episodes: i
     }
 
 
-def run_ours(env_id: str, model: str, seed: int, total_steps: int, eval_episodes: int = 20, threads: int = 1) -> dict:
-    """Train one of our models with the ``generic`` preset and evaluate it like the peer (fresh beliefs)."""
+def run_ours(env_id: str, model: str, seed: int, total_steps: int, eval_episodes: int = 20, threads: int = 1,
+             overrides: dict[str, Any] | None = None) -> dict:
+    """Train one of our models with the ``generic`` preset (plus ``overrides``, ``{"algo.gamma": 0.98}``) and
+    evaluate it like the peer (fresh beliefs)."""
     import tempfile
 
     import dpfrl
@@ -166,7 +171,8 @@ def run_ours(env_id: str, model: str, seed: int, total_steps: int, eval_episodes
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         run = dpfrl.train(env_id, model=model, total_steps=total_steps, seed=seed, run_dir=Path(tmp) / "run",
-                          torch_threads=threads, eval_episodes=0)
+                          torch_threads=threads, eval_episodes=0,
+                          **{key.replace(".", "__"): value for key, value in (overrides or {}).items()})
         train_seconds = time.perf_counter() - start
         start = time.perf_counter()
         result = run.evaluate(episodes=eval_episodes)
@@ -198,7 +204,34 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--models", default="recurrent-ppo,gru,dpfrl",
                         help="comma-separated: recurrent-ppo (the peer) and any of our models (generic preset)")
     parser.add_argument("--json", default=None, help="write all runs here (must not exist)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="a generic-preset override for our models (VALUE in JSON), e.g. algo.gamma=0.98")
     return parser.parse_args(argv)
+
+
+def parse_overrides(flags: list[str], models: list[str]) -> dict[str, Any]:
+    """``["algo.gamma=0.98"]`` -> ``{"algo.gamma": 0.98}``, checked against the generic preset of each of our
+    ``models``; raises ValueError with one line naming the flag."""
+    from dpfrl.errors import ConfigError
+    from dpfrl.experiments.presets import resolve
+    from dpfrl.training.config import apply_overrides
+
+    out: dict[str, Any] = {}
+    for flag in flags:
+        key, sep, text = flag.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set {flag!r}: expected KEY=VALUE, e.g. --set algo.gamma=0.98")
+        try:
+            out[key.strip()] = json.loads(text)
+        except json.JSONDecodeError:
+            raise ValueError(f"--set {flag!r}: VALUE must be JSON (quote strings: {key}='\"text\"')") from None
+    for model in models if out else []:
+        if model != "recurrent-ppo":
+            try:
+                apply_overrides(resolve("generic", model), [f"{k}={json.dumps(v)}" for k, v in out.items()])
+            except (ConfigError, ValueError) as exc:
+                raise ValueError(f"--set: {exc}") from None
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -215,6 +248,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.json and os.path.exists(args.json):
         print(f"peer_pomdp: {args.json} exists; pass a new --json path (results are never overwritten)", file=sys.stderr)
         return 2
+    models = [m for m in args.models.split(",") if m.strip()]
+    try:
+        overrides = parse_overrides(args.overrides, models)
+    except ValueError as exc:
+        print(f"peer_pomdp: {exc}", file=sys.stderr)
+        return 2
     try:
         import sb3_contrib  # noqa: F401
     except ImportError:
@@ -222,17 +261,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     steps = args.steps or ZOO_PPO_LSTM[args.env]["n_timesteps"]
-    models = [m for m in args.models.split(",") if m.strip()]
     runs = []
     for seed in seeds:
         for model in models:
             if model == "recurrent-ppo":
                 runs.append({"model": model, **run_recurrent_ppo(args.env, seed, steps, args.eval_episodes, args.threads)})
             else:
-                runs.append(run_ours(args.env, model, seed, steps, args.eval_episodes, args.threads))
+                runs.append(run_ours(args.env, model, seed, steps, args.eval_episodes, args.threads, overrides))
             print(json.dumps({k: v for k, v in runs[-1].items() if k != "eval_returns"}), flush=True)
     summary = {"env": args.env, "peer": "sb3_contrib.RecurrentPPO, rl-baselines3-zoo ppo_lstm hyperparameters",
-               "ours": "dpfrl generic preset", "requested_steps": steps, "seeds": seeds, "eval_episodes": args.eval_episodes,
+               "ours": "dpfrl generic preset", "overrides": overrides, "requested_steps": steps, "seeds": seeds,
+               "eval_episodes": args.eval_episodes,
                "threads": args.threads, "by_model": _by_model(runs), "runs": runs}
     print(json.dumps(summary["by_model"]), flush=True)
     if args.json:

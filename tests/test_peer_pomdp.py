@@ -35,3 +35,15 @@ def test_a_tiny_run_is_repeatable_and_never_overwrites(tmp_path):
     assert json.loads(out.read_text())["runs"][0]["env"] == "CartPoleNoVel-v1"
     assert peer.main(["--steps", "256", "--json", str(out)]) == 2
     assert peer.main(["--seeds", "a,b"]) == 2
+
+
+def test_overrides_are_parsed_checked_and_refused_with_one_line(capsys):
+    peer = _load()
+    assert peer.parse_overrides(["algo.gamma=0.98", "algo.gae_lambda=0.9"], ["recurrent-ppo", "gru"]) == {
+        "algo.gamma": 0.98, "algo.gae_lambda": 0.9}
+    for flag in ("algo.gamma", "algo.gamma=x", "algo.nope=1", 'algo.gamma="a"'):
+        with pytest.raises(ValueError, match="--set"):
+            peer.parse_overrides([flag], ["gru"])
+    assert peer.main(["--set", "algo.nope=1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "algo.nope" in err[0]
