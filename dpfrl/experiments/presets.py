@@ -75,11 +75,12 @@ def _generic() -> TrainConfig:
     Where each setting comes from (rl-baselines3-zoo ``hyperparams/ppo_lstm.yml``, CartPoleNoVel-v1, and
     CleanRL's ``ppo.py`` defaults; the measured tuning is in docs/notes/generic-preset-tuning.md):
 
-    * PPO with Adam, 8 envs x 32 steps, one minibatch of 256 steps, 20 epochs, GAE lambda 0.8, gamma 0.98,
-      entropy 0, lr 1e-3 decayed linearly to 0: the zoo's ppo_lstm CartPoleNoVel settings (its ``lin_0.001``).
-      Clip 0.2 is constant (the zoo decays it too); grad-norm clip 0.5 and value weight 0.5 are both libraries'.
-    * Observations normalised by a running mean/std kept in the model (the zoo's ``normalize: True``, i.e.
-      VecNormalize, for observations); rewards are not normalised.
+    * PPO with Adam, 8 envs x 32 steps, one minibatch of 256 steps, 20 epochs, GAE lambda 0.8, entropy 0, lr 1e-3
+      decayed linearly to 0: the zoo's ppo_lstm CartPoleNoVel settings (its ``lin_0.001``). Clip 0.2 is constant
+      (the zoo decays it too); grad-norm clip 0.5 and value weight 0.5 are both libraries'.
+    * gamma 0.995, not the zoo's 0.98: a horizon long enough to see a cart drift off the track (the tuning notes).
+    * Observations normalised by a running mean/std kept in the model, and training rewards by the running std
+      of the discounted return: the two halves of the zoo's ``normalize: True`` (VecNormalize).
     * Small models: H = 64 (the zoo's LSTM 64), a one-layer 64-unit observation MLP, previous-action encoding 16,
       64-unit heads; DPFRL with K = 16 particles, soft-resampling alpha 0.5 and 64 MGF features.
     * 100k agent steps (the zoo's ``n_timesteps``), 20 evaluation episodes.
@@ -90,8 +91,8 @@ def _generic() -> TrainConfig:
         model=ModelConfig(hidden_size=64, obs_hidden=(64,), action_encoding=16, head_hidden=64, normalize_obs=True,
                           belief=belief),
         algo=AlgoConfig(name="ppo", num_envs=8, num_steps=32, num_minibatches=1, num_epochs=20, lr=1e-3,
-                        lr_schedule="linear", optimizer="adam", gamma=0.98, gae_lambda=0.8, entropy_coef=0.0,
-                        clip_range=0.2, max_grad_norm=0.5),
+                        lr_schedule="linear", optimizer="adam", gamma=0.995, gae_lambda=0.8, entropy_coef=0.0,
+                        clip_range=0.2, max_grad_norm=0.5, normalize_reward=True),
         total_steps=100_000, log_interval=4_096, checkpoint_interval=100_000, eval_episodes=20,
     )
 
