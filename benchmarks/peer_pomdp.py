@@ -210,27 +210,25 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 
 def parse_overrides(flags: list[str], models: list[str]) -> dict[str, Any]:
-    """``["algo.gamma=0.98"]`` -> ``{"algo.gamma": 0.98}``, checked against the generic preset of each of our
-    ``models``; raises ValueError with one line naming the flag."""
+    """``["algo.gamma=0.98"]`` -> ``{"algo.gamma": 0.98}``: applied to the generic preset of each of our ``models``
+    as ``dpfrl train --set`` applies them, and read back typed; raises ValueError with one line naming the flag."""
     from dpfrl.errors import ConfigError
     from dpfrl.experiments.presets import resolve
     from dpfrl.training.config import apply_overrides
 
+    data: dict[str, Any] = {}
+    for model in [m for m in models if m != "recurrent-ppo"] or ["gru"]:
+        try:
+            data = apply_overrides(resolve("generic", model), flags).to_dict()
+        except (ConfigError, ValueError) as exc:
+            raise ValueError(f"--set: {exc}") from None
     out: dict[str, Any] = {}
     for flag in flags:
-        key, sep, text = flag.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"--set {flag!r}: expected KEY=VALUE, e.g. --set algo.gamma=0.98")
-        try:
-            out[key.strip()] = json.loads(text)
-        except json.JSONDecodeError:
-            raise ValueError(f"--set {flag!r}: VALUE must be JSON (quote strings: {key}='\"text\"')") from None
-    for model in models if out else []:
-        if model != "recurrent-ppo":
-            try:
-                apply_overrides(resolve("generic", model), [f"{k}={json.dumps(v)}" for k, v in out.items()])
-            except (ConfigError, ValueError) as exc:
-                raise ValueError(f"--set: {exc}") from None
+        key = flag.split("=", 1)[0].strip()
+        node: Any = data
+        for part in key.split("."):
+            node = node[part]
+        out[key] = node
     return out
 
 
