@@ -235,17 +235,20 @@ def _plot(cells: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 6))
+    drawn = 0
     for c in cells:
         curves = [r["_curve"] for r in c["_runs"] if r["_curve"][0]]
         if not curves:
             continue
+        style = {"color": f"C{drawn % 10}", "ls": ("-", "--", "-.")[drawn // 10 % 3]}  # 10 colours, then a new dash
+        drawn += 1
         hi = min(x[-1] for x, _ in curves)
         grid = np.linspace(min(x[0] for x, _ in curves), hi, 200)
         ys = np.stack([np.interp(grid, x, y) for x, y in curves])
         mean = ys.mean(axis=0)
         se = ys.std(axis=0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
-        ax.plot(grid, mean, label=f"{c['cell']} ({len(ys)} seeds)")
-        ax.fill_between(grid, mean - se, mean + se, alpha=0.2)
+        ax.plot(grid, mean, label=f"{c['cell']} ({len(ys)} seeds)", **style)
+        ax.fill_between(grid, mean - se, mean + se, alpha=0.2, color=style["color"])
     ax.axhline(-361, color="grey", ls=":", label="random policy")
     ax.axhline(-87.5, color="black", ls="--", label="true-state oracle")
     ax.set_xlabel("agent steps")
