@@ -1,6 +1,6 @@
 """Collect the Mountain Hike fidelity study: one row per run, tables over seeds, curves with seed bands.
 
-    python benchmarks/mountain_hike_fidelity.py RUN_ROOT [RUN_ROOT ...] OUT [--previous RESULTS_CSV]
+    python benchmarks/mountain_hike_fidelity.py RUN_ROOT [RUN_ROOT ...] OUT [--previous RESULTS_CSV] [--by-l SETTING]
 
 Finds every run directory (config.json + metrics.jsonl) below the ``RUN_ROOT``s and writes into ``OUT``:
 
@@ -16,7 +16,9 @@ Finds every run directory (config.json + metrics.jsonl) below the ``RUN_ROOT``s 
   error over seeds of the evaluation means, with the seeds' own figures and the mean diagnostics;
 - ``curves.png``: training return against steps per cell, the mean over seeds with a band of one standard
   error;
-- ``per-run/<cell>/s<seed>/``: each run's config.json, metrics.jsonl and summary.json (no checkpoints).
+- ``per-run/<cell>/s<seed>/``: each run's config.json, metrics.jsonl and summary.json (no checkpoints);
+- with ``--by-l SETTING``, ``curves-by-l.png``: the paper's Fig. 4 layout, one panel per noise length l and one
+  curve per model (mean over seeds, band of one standard error), for the cells named ``<model> l=<l> SETTING``.
 
 ``--previous RESULTS_CSV`` carries over the rows of an earlier ``results.csv`` whose runs are not below the
 ``RUN_ROOT``s (runs whose directories are gone): they enter the tables, not ``curves.png``.
@@ -228,6 +230,27 @@ def write(rows: list[dict], out: Path) -> None:
                 shutil.copyfile(source, dest / name)
 
 
+def _band(ax, runs: list[dict], label: str, style: dict) -> bool:
+    """Draw the runs' mean training curve with a band of one standard error over seeds; False if none has a curve."""
+    curves = [r["_curve"] for r in runs if r["_curve"][0]]
+    if not curves:
+        return False
+    grid = np.linspace(min(x[0] for x, _ in curves), min(x[-1] for x, _ in curves), 200)
+    ys = np.stack([np.interp(grid, x, y) for x, y in curves])
+    mean = ys.mean(axis=0)
+    se = ys.std(axis=0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
+    ax.plot(grid, mean, label=f"{label} ({len(ys)} seed{'s' if len(ys) > 1 else ''})", **style)
+    ax.fill_between(grid, mean - se, mean + se, alpha=0.2, color=style["color"])
+    return True
+
+
+def _references(ax, bottom: float = -700) -> None:
+    ax.axhline(-361, color="grey", ls=":", label="random policy")
+    ax.axhline(-87.5, color="black", ls="--", label="true-state oracle")
+    ax.set_xlabel("agent steps")
+    ax.set_ylim(bottom, -50)  # diverging runs leave the plot below the bottom
+
+
 def _plot(cells: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -237,27 +260,50 @@ def _plot(cells: list[dict], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(9, 6))
     drawn = 0
     for c in cells:
-        curves = [r["_curve"] for r in c["_runs"] if r["_curve"][0]]
-        if not curves:
-            continue
         style = {"color": f"C{drawn % 10}", "ls": ("-", "--", "-.")[drawn // 10 % 3]}  # 10 colours, then a new dash
-        drawn += 1
-        hi = min(x[-1] for x, _ in curves)
-        grid = np.linspace(min(x[0] for x, _ in curves), hi, 200)
-        ys = np.stack([np.interp(grid, x, y) for x, y in curves])
-        mean = ys.mean(axis=0)
-        se = ys.std(axis=0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
-        ax.plot(grid, mean, label=f"{c['cell']} ({len(ys)} seeds)", **style)
-        ax.fill_between(grid, mean - se, mean + se, alpha=0.2, color=style["color"])
-    ax.axhline(-361, color="grey", ls=":", label="random policy")
-    ax.axhline(-87.5, color="black", ls="--", label="true-state oracle")
-    ax.set_xlabel("agent steps")
+        drawn += _band(ax, c["_runs"], c["cell"], style)
+    _references(ax)
     ax.set_ylabel("training return (mean of the last 100 episodes)")
-    ax.set_ylim(-700, -50)  # diverging runs leave the plot below -700
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below: the curves stay visible
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.18))  # below: the curves stay visible
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
+
+
+def plot_by_l(cells: list[dict], setting: str, path: Path) -> dict[int, list[str]]:
+    """The paper's Fig. 4 layout: one panel per noise length l, one curve per model, for the cells named
+    ``<model> l=<l> <setting>`` (e.g. ``2M time_limit=terminal``). Returns the models drawn in each panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    chosen: dict[int, list[dict]] = {}
+    for c in cells:
+        run = c["_runs"][0]
+        if c["cell"] == f"{run['model']} l={run['l']} {setting}".strip():
+            chosen.setdefault(run["l"], []).append(c)
+    drawn: dict[int, list[str]] = {}
+    if not chosen:
+        return drawn
+    ls = sorted(chosen)
+    fig, axes = plt.subplots(1, len(ls), figsize=(4.5 * len(ls), 4), sharey=True, squeeze=False)
+    colours = {"dpfrl": "C0", "gru": "C1", "dvrl": "C2"}
+    for ax, l_len in zip(axes[0], ls, strict=True):
+        for c in sorted(chosen[l_len], key=lambda c: c["_runs"][0]["model"]):
+            model = c["_runs"][0]["model"]
+            style = {"color": colours.get(model, f"C{3 + len(drawn.get(l_len, []))}"), "ls": "-"}
+            if _band(ax, c["_runs"], model, style):
+                drawn.setdefault(l_len, []).append(model)
+        _references(ax, bottom=-450)
+        ax.set_title(f"l = {l_len}")
+        ax.legend(fontsize=7, loc="lower right")
+    axes[0][0].set_ylabel("training return (mean of the last 100 episodes)")
+    fig.suptitle(f"Mountain Hike, {setting}: mean over seeds, band of one standard error", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return drawn
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -267,6 +313,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("out", type=Path, help="output directory (its tables are rewritten)")
     parser.add_argument("--previous", type=Path, metavar="RESULTS_CSV",
                         help="an earlier results.csv whose rows for runs not found below the roots are kept")
+    parser.add_argument("--by-l", metavar="SETTING",
+                        help="also write curves-by-l.png: one panel per l, one curve per model, for the cells "
+                             "named '<model> l=<l> SETTING' (e.g. '2M time_limit=terminal')")
     args = parser.parse_args(argv)
     if args.previous is not None and not args.previous.is_file():
         print(f"mountain_hike_fidelity: --previous {args.previous}: no such file; give an earlier results.csv",
@@ -285,6 +334,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{len(kept)} rows kept from {args.previous}")
     write(rows, args.out)
     print(f"{len(rows)} runs -> {args.out}/results.csv, cells.csv, results.md, curves.png")
+    if args.by_l is not None:
+        drawn = plot_by_l(summarise(rows), args.by_l, args.out / "curves-by-l.png")
+        if not drawn:
+            print(f"mountain_hike_fidelity: --by-l {args.by_l!r}: no cell is named '<model> l=<l> {args.by_l}'; "
+                  "give a setting as cells.csv names it after 'l=<l>'", file=sys.stderr)
+            return 2
+        panels = "; ".join(f"l={k}: " + ", ".join(v) for k, v in sorted(drawn.items()))
+        print(f"curves-by-l.png: {panels}")
     return 0
 
 

@@ -98,3 +98,20 @@ def test_previous_rows_are_kept_for_runs_that_are_gone(tmp_path, fidelity):
 def test_no_runs_is_an_error(tmp_path, fidelity, capsys):
     assert fidelity.main([str(tmp_path), str(tmp_path / "out")]) == 2
     assert "no run directories" in capsys.readouterr().err
+
+
+def test_curves_by_l_draw_one_panel_per_l_and_one_curve_per_model(tmp_path, fidelity):
+    root = tmp_path / "runs"
+    for model in ("dpfrl", "gru"):
+        for seed in (0, 1):
+            _run(root, f"{model}-{seed}", model, seed, ['algo.time_limit="terminal"'], -120.0)
+    _run(root, "l0", "dpfrl", 0, ['algo.time_limit="terminal"', "env.options.noise_length=0"], -90.0)
+    _run(root, "other", "dvrl", 0, [], -130.0)  # not the setting: left out
+    cells = fidelity.summarise([fidelity.read_run(p) for p in sorted(root.iterdir())])
+    drawn = fidelity.plot_by_l(cells, "1M time_limit=terminal", tmp_path / "by-l.png")
+    assert drawn == {0: ["dpfrl"], 100: ["dpfrl", "gru"]}
+    assert (tmp_path / "by-l.png").stat().st_size > 0
+    out = tmp_path / "out"
+    assert fidelity.main([str(root), str(out), "--by-l", "1M time_limit=terminal"]) == 0
+    assert (out / "curves-by-l.png").exists()
+    assert fidelity.main([str(root), str(out), "--by-l", "3M"]) == 2
