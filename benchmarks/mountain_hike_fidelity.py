@@ -193,7 +193,7 @@ def _dest(row: dict) -> str:
     return f"per-run/{cell_name(cell_of(row)).replace(' ', '_').replace('=', '-')}/s{row['seed']}"
 
 
-def write(rows: list[dict], out: Path) -> None:
+def write(rows: list[dict], out: Path, cells: list[dict]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     for row in rows:
         if "_source" not in row:  # a run read from its directory, copied below (its run_dir relative to OUT)
@@ -202,7 +202,6 @@ def write(rows: list[dict], out: Path) -> None:
         writer = csv.DictWriter(handle, COLUMNS, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(sorted(rows, key=lambda r: (cell_name(cell_of(r)), r["seed"])))
-    cells = summarise(rows)
     keys = ["cell", "seeds", "evaluated", "eval_mean", "eval_se", "per_seed", "steps", "train_return",
             *SHOWN_DIAGNOSTICS]
     with open(out / "cells.csv", "w", newline="") as handle:
@@ -270,6 +269,16 @@ def _plot(cells: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def cells_by_l(cells: list[dict], setting: str) -> dict[int, list[dict]]:
+    """The cells named ``<model> l=<l> <setting>``, grouped by l."""
+    chosen: dict[int, list[dict]] = {}
+    for c in cells:
+        run = c["_runs"][0]
+        if c["cell"] == f"{run['model']} l={run['l']} {setting}".strip():
+            chosen.setdefault(run["l"], []).append(c)
+    return chosen
+
+
 def plot_by_l(cells: list[dict], setting: str, path: Path) -> dict[int, list[str]]:
     """The paper's Fig. 4 layout: one panel per noise length l, one curve per model, for the cells named
     ``<model> l=<l> <setting>`` (e.g. ``2M time_limit=terminal``). Returns the models drawn in each panel."""
@@ -278,11 +287,7 @@ def plot_by_l(cells: list[dict], setting: str, path: Path) -> dict[int, list[str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    chosen: dict[int, list[dict]] = {}
-    for c in cells:
-        run = c["_runs"][0]
-        if c["cell"] == f"{run['model']} l={run['l']} {setting}".strip():
-            chosen.setdefault(run["l"], []).append(c)
+    chosen = cells_by_l(cells, setting)
     drawn: dict[int, list[str]] = {}
     if not chosen:
         return drawn
@@ -332,14 +337,15 @@ def main(argv: list[str] | None = None) -> int:
         kept = [r for r in read_previous(args.previous) if (cell_of(r), r["seed"]) not in found]
         rows += kept
         print(f"{len(kept)} rows kept from {args.previous}")
-    write(rows, args.out)
+    cells = summarise(rows)
+    if args.by_l is not None and not cells_by_l(cells, args.by_l):  # checked before anything is written
+        print(f"mountain_hike_fidelity: --by-l {args.by_l!r}: no cell is named '<model> l=<l> {args.by_l}'; "
+              "give a setting as cells.csv names it after 'l=<l>'", file=sys.stderr)
+        return 2
+    write(rows, args.out, cells)
     print(f"{len(rows)} runs -> {args.out}/results.csv, cells.csv, results.md, curves.png")
     if args.by_l is not None:
-        drawn = plot_by_l(summarise(rows), args.by_l, args.out / "curves-by-l.png")
-        if not drawn:
-            print(f"mountain_hike_fidelity: --by-l {args.by_l!r}: no cell is named '<model> l=<l> {args.by_l}'; "
-                  "give a setting as cells.csv names it after 'l=<l>'", file=sys.stderr)
-            return 2
+        drawn = plot_by_l(cells, args.by_l, args.out / "curves-by-l.png")
         panels = "; ".join(f"l={k}: " + ", ".join(v) for k, v in sorted(drawn.items()))
         print(f"curves-by-l.png: {panels}")
     return 0

@@ -114,4 +114,7 @@ def test_curves_by_l_draw_one_panel_per_l_and_one_curve_per_model(tmp_path, fide
     out = tmp_path / "out"
     assert fidelity.main([str(root), str(out), "--by-l", "1M time_limit=terminal"]) == 0
     assert (out / "curves-by-l.png").exists()
+    before = (out / "results.csv").read_bytes()
+    (root / "other" / "metrics.jsonl").unlink()  # the next call would rewrite results.csv without this run
     assert fidelity.main([str(root), str(out), "--by-l", "3M"]) == 2
+    assert (out / "results.csv").read_bytes() == before  # bad input writes nothing
