@@ -150,6 +150,21 @@ def check_gym_id(env_id: str) -> str:
     return bare
 
 
+def gym_action_space(env_id: str) -> gym.Space | None:
+    """The action space of the Gymnasium env ``env_id`` (``<id>`` or ``module:<id>``), made once with its
+    registered defaults and closed; None when it cannot be made so (the run's own env construction then reports
+    why, in one line)."""
+    bare = check_gym_id(env_id)
+    try:
+        env = gym.make(bare)
+    except Exception:  # an env that needs options: the caller falls back, the real construction explains
+        return None
+    try:
+        return env.action_space
+    finally:
+        env.close()
+
+
 def _import_env_module(module: str, env_id: str) -> None:
     try:
         importlib.import_module(module)

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -58,7 +59,7 @@ def _env_only(trainer) -> _Phase:
     env, n = trainer.env, trainer.config.algo.num_envs
     rng = np.random.default_rng(0)
     space = env.single_action_space
-    if trainer.model.discrete:
+    if isinstance(space, gym.spaces.Discrete):
         actions = lambda: rng.integers(0, env.single_action_space.n, n)  # noqa: E731
     elif not trainer.model.gaussian:  # MultiDiscrete, MultiBinary
         space.seed(0)

@@ -38,6 +38,7 @@ from dpfrl.experiments.runspec import (
     resumed_config_text,
     run_training,
     spec_preset,
+    spec_preset_choice,
 )
 from dpfrl.training.checkpoint import checkpoint_config, load_checkpoint
 from dpfrl.training.config import apply_overrides, check_seed, stored_config
@@ -115,7 +116,8 @@ def _parser() -> argparse.ArgumentParser:
                    "whose config.json dpfrl wrote)")
     t.add_argument("--repair-metrics", action="store_true", help="with --resume: cut metrics.jsonl back to the "
                    "checkpoint's last metrics line when it does not end there (the old file kept as metrics.jsonl.bak)")
-    t.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
+    t.add_argument("--print-config", action="store_true",
+                   help="print the resolved config as JSON and exit (which preset, and why, goes to stderr)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
@@ -197,6 +199,8 @@ def cmd_train(args) -> int:
     spec = spec_from_args(args)
     config = resolve_config(spec)
     if args.print_config:
+        preset, why = spec_preset_choice(spec)
+        print(f"dpfrl train: preset {preset} ({why}); the config follows on stdout", file=sys.stderr)
         print(json.dumps(config.to_dict(), indent=2))
         return 0
     model = args.model or config.model.kind

@@ -19,6 +19,8 @@ import functools
 import json
 from typing import Any
 
+import gymnasium as gym
+
 from dpfrl.belief.particle_filter import BeliefConfig
 from dpfrl.errors import ConfigError
 from dpfrl.experiments.models import apply_model, get_model
@@ -27,8 +29,8 @@ from dpfrl.training.algo_config import AlgoConfig
 from dpfrl.training.algorithms import ALGORITHMS
 from dpfrl.training.config import EnvConfig, TrainConfig, apply_overrides
 
-__all__ = ["ATARI_GAMES", "AUTHORS_CODE", "FAMILY_PRESETS", "PRESETS", "REFERENCES", "default_preset",
-           "env_overrides", "get_preset", "preset_names", "resolve"]
+__all__ = ["ATARI_GAMES", "AUTHORS_CODE", "FAMILY_PRESETS", "GENERIC_PRESETS", "PRESETS", "REFERENCES",
+           "default_preset", "env_overrides", "get_preset", "preset_choice", "preset_names", "resolve"]
 
 # Mountain Hike reference returns (mean over 4,000 episodes): a uniformly random policy and a policy that sees the true state
 MH_REFERENCES = {"random": -361.0, "true-state oracle": -87.5}
@@ -113,6 +115,23 @@ def _generic() -> TrainConfig:
     )
 
 
+def _generic_continuous() -> TrainConfig:
+    """Small vector-observation POMDPs with Box actions (chosen for them automatically; docs/own-env.md).
+
+    The ``generic`` preset's models and normalisation with rl-baselines3-zoo's ``ppo_lstm`` PendulumNoVel-v1
+    settings: 4 envs x 1,024-step rollouts, 10 epochs, constant lr 1e-3, gamma 0.9, GAE lambda 0.95, clip 0.2,
+    entropy 0, and generalised state-dependent exploration redrawn every 4 steps (``model.gsde``). Each
+    rollout is cut into 128-step sequences (``algo.sequence_length``) drawn one per minibatch, 32 per epoch: the
+    128-step minibatches of sb3-contrib's RecurrentPPO. 100k agent steps (the zoo's ``n_timesteps``).
+    """
+    config = _generic()
+    model = dataclasses.replace(config.model, gsde=True, gsde_sample_freq=4)
+    algo = dataclasses.replace(config.algo, num_envs=4, num_steps=1024, sequence_length=128, num_minibatches=32,
+                               num_epochs=10, lr=1e-3, lr_schedule="constant", gamma=0.9, gae_lambda=0.95)
+    return dataclasses.replace(config, env=EnvConfig("gym:PendulumNoVel-v1"), model=model, algo=algo,
+                               log_interval=4_096)
+
+
 # The paper's ten Flickering / Natural Flickering Atari games (Tables 2 and 3)
 ATARI_GAMES = ("Pong", "ChopperCommand", "MsPacman", "Centipede", "BeamRider", "Frostbite", "Bowling", "IceHockey",
                "DoubleDunk", "Asteroids")
@@ -172,6 +191,7 @@ PRESETS = {
     "cue-memory": _cue_memory,
     "two-doors": _two_doors,
     "generic": _generic,
+    "generic-continuous": _generic_continuous,
     "navigation": _navigation,
     **{f"{FLICKERING_PREFIX}{g}": functools.partial(_atari, g, False) for g in ATARI_GAMES},
     **{f"{NATURAL_PREFIX}{g}": functools.partial(_atari, g, True) for g in ATARI_GAMES},
@@ -186,15 +206,30 @@ TWO_DOORS_REFERENCES = {"random": -0.314, "exact-belief heuristic": 0.786, "true
 REFERENCES = {**{name: MH_REFERENCES for name in PRESETS if name.startswith("mountain-hike")},
               "navigation": NAV_REFERENCES, "two-doors": TWO_DOORS_REFERENCES}
 
-# The preset an env family trains with when none is named; any other env (a Gymnasium id) gets "generic"
+# The preset an env family trains with when none is named; any other env (a Gymnasium id) gets a generic one
 FAMILY_PRESETS = {"mountain-hike": "mountain-hike-l0", "cue-memory": "cue-memory", "navigation": "navigation",
                   "two-doors": "two-doors",
                   "flickering-atari": "flickering-atari-Pong"}
+GENERIC_PRESETS = ("generic", "generic-continuous")
+"""The presets made for any env (their env is only an example): the defaults for an env that is not ours."""
 
 
-def default_preset(env_name: str) -> str:
-    """The preset for ``env.name`` when the user names an env but no preset: the family's own, else ``generic``."""
-    return FAMILY_PRESETS.get(env_name, "generic")
+def default_preset(env_name: str, action_space: gym.Space | None = None) -> str:
+    """The preset for ``env.name`` when the user names an env but no preset: the family's own, else
+    ``generic-continuous`` for Box actions (``action_space``) and ``generic`` for any other."""
+    return preset_choice(env_name, action_space)[0]
+
+
+def preset_choice(env_name: str, action_space: gym.Space | None = None) -> tuple[str, str]:
+    """``(preset, why)``: :func:`default_preset` and the reason for it, in a few words."""
+    if env_name in FAMILY_PRESETS:
+        return FAMILY_PRESETS[env_name], f"the {env_name} family's own preset"
+    shown = " ".join(str(action_space).split())
+    if isinstance(action_space, gym.spaces.Box):
+        return "generic-continuous", f"{env_name} has continuous actions, {shown}"
+    if action_space is None:
+        return "generic", f"{env_name}: its action space could not be read without options; generic assumes discrete"
+    return "generic", f"{env_name} has {type(action_space).__name__} actions, {shown}"
 
 
 def env_overrides(config: TrainConfig, env_name: str) -> list[str]:

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from dpfrl.checks import check_number, is_int
-from dpfrl.envs.factory import canonical_env_name, check_gym_id
+from dpfrl.envs.factory import canonical_env_name, check_gym_id, gym_action_space
 from dpfrl.errors import (
     EXIT_FINISHED,
     EXIT_INTERRUPTED,
@@ -34,7 +34,7 @@ from dpfrl.errors import (
 )
 from dpfrl.experiments.models import check_options as check_model_options
 from dpfrl.experiments.popgym import is_popgym, max_mean_episodic_return
-from dpfrl.experiments.presets import default_preset, env_overrides, resolve
+from dpfrl.experiments.presets import FAMILY_PRESETS, env_overrides, preset_choice, resolve
 from dpfrl.training.config import TrainConfig, apply_overrides, stored_config
 from dpfrl.training.files import RunLock, atomic_write, check_no_links, read_text, remove_stale_temporaries
 from dpfrl.training.logger import metrics_problem
@@ -69,11 +69,18 @@ class RunSpec:
 
 def spec_preset(spec: RunSpec) -> str:
     """The preset a spec trains from: its own, else its env's default preset."""
+    return spec_preset_choice(spec)[0]
+
+
+def spec_preset_choice(spec: RunSpec) -> tuple[str, str]:
+    """``(preset, why)`` of :func:`spec_preset`: a Gymnasium env is made once to read its action space."""
     if spec.preset is not None:
-        return spec.preset
+        return spec.preset, "named with --preset"
     if spec.env is None:
         raise ConfigError("--preset or --env is required (see `dpfrl presets`)")
-    return default_preset(canonical_env_name(spec.env))
+    name = canonical_env_name(spec.env)
+    space = gym_action_space(name[4:]) if name.startswith("gym:") and name not in FAMILY_PRESETS else None
+    return preset_choice(name, space)
 
 
 def scale_budget(config: TrainConfig, scale: float) -> TrainConfig:

@@ -9,9 +9,9 @@ BatchNorm normalises each step's batch on its own runs the steps one by one.
 
 Observations: any space :mod:`dpfrl.envs.spaces` supports; a non-Box space is seen as its flat
 :class:`~dpfrl.envs.spaces.LayoutBox` (observations flattened by its layout). Actions: Discrete (Categorical),
-MultiDiscrete (a product of Categoricals, :class:`~dpfrl.models.distributions.MultiCategorical`), MultiBinary
-(independent Bernoullis) and 1-D Box (Normal). Discrete and MultiDiscrete actions are held as indices from 0;
-:meth:`ActorCritic.env_action` adds the space's ``start``.
+MultiDiscrete (a product of Categoricals), MultiBinary (independent Bernoullis) and 1-D Box (Normal, or gSDE),
+each through its :mod:`~dpfrl.models.action_heads` head. Discrete and MultiDiscrete actions are held as indices
+from 0; :meth:`ActorCritic.env_action` adds the space's ``start``.
 """
 
 from __future__ import annotations
@@ -22,13 +22,12 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
-from torch.distributions import Bernoulli, Categorical, Normal
 
 from dpfrl.belief.noise import StepNoise
 from dpfrl.envs.spaces import LayoutBox, flat_observation_space, observation_shape
+from dpfrl.models.action_heads import make_action_head
 from dpfrl.models.config import ModelConfig
 from dpfrl.models.cores import CoreInputs, GRUCore, get_core
-from dpfrl.models.distributions import MultiCategorical
 from dpfrl.networks.encoders import ActionEncoder, make_obs_encoder
 from dpfrl.networks.init import authors_init
 from dpfrl.networks.running_norm import RunningNorm
@@ -68,30 +67,19 @@ class ActorCritic(nn.Module):
         obs_size, act_size = int(self.obs_encoder.output_size), config.action_encoding  # type: ignore[arg-type]
         obs_shape, decoder_hidden = observation_shape(obs_space), tuple(reversed(config.obs_hidden))
         self.core = get_core(config.kind).from_config(config, CoreInputs(obs_size, act_size, obs_shape, decoder_hidden))
-        self.discrete = isinstance(action_space, gym.spaces.Discrete)
-        self.categories = self.action_encoder.categories  # MultiDiscrete: values per component, else ()
-        self.binary = isinstance(action_space, gym.spaces.MultiBinary)
-        self.gaussian = not (self.discrete or self.categories or self.binary)
-        out = self.action_encoder.input_size
+        self.head = make_action_head(action_space, config)
+        self.gaussian = self.head.continuous
         hidden = config.head_hidden or config.hidden_size
-        self.actor = _head(self.core.feature_size, hidden, out, gain=0.01)
+        self.actor = _head(self.core.feature_size, hidden, self.head.out_size, gain=0.01)
         self.critic_memory = CriticMemory(obs_space, action_space, config) if config.critic_core == "gru" else None
         critic_in = self.critic_memory.feature_size if self.critic_memory is not None else self.core.feature_size
         self.critic = _head(critic_in, hidden, 1, gain=1.0)
-        if self.gaussian:
-            self.log_std = nn.Parameter(torch.full((out,), float(config.log_std_init)))
-        self._start: Any = None
-        if self.discrete or self.categories:
-            self._start = np.asarray(action_space.start)  # type: ignore[attr-defined]  # (Multi)Discrete
-        self._scale = self._center = None
-        if config.action_scaling and self.gaussian:
-            low, high = np.asarray(action_space.low, np.float64), np.asarray(action_space.high, np.float64)  # type: ignore[attr-defined]
-            if not (np.isfinite(low).all() and np.isfinite(high).all()):
-                raise ValueError("model.action_scaling: needs a Box action space with finite bounds")
-            self._scale, self._center = (high - low) / 2.0, (high + low) / 2.0
+        log_std_shape = self.head.log_std_shape(hidden)
+        if log_std_shape is not None:
+            self.log_std = nn.Parameter(torch.full(log_std_shape, float(config.log_std_init)))
         if config.init == "authors":
             authors_init(self)
-            if not self.discrete:  # the Gaussian mean layer
+            if self.gaussian:  # the Gaussian mean layer
                 with torch.no_grad():
                     self.actor[-1].weight.mul_(0.01)  # type: ignore[operator]  # a Linear's weight
 
@@ -146,41 +134,26 @@ class ActorCritic(nn.Module):
     def with_action(self, state: PolicyState, action: torch.Tensor) -> PolicyState:
         return state._replace(prev_action=self.action_encoder.as_vector(action))
 
-    def sample(self, dist, deterministic: bool, generator: torch.Generator | None = None) -> torch.Tensor:
-        if self.categories:
-            return dist.mode() if deterministic else dist.sample(generator)
-        if self.binary:
-            if deterministic:
-                return (dist.logits > 0).to(dist.logits.dtype)
-            u = torch.rand(dist.logits.shape, generator=generator, device=dist.logits.device, dtype=dist.logits.dtype)
-            return (u < dist.probs).to(dist.logits.dtype)
-        if deterministic:
-            return dist.probs.argmax(-1) if self.discrete else dist.mean
-        if self.discrete:
-            return torch.multinomial(dist.probs, 1, generator=generator).squeeze(-1)
-        eps = torch.randn(dist.mean.shape, generator=generator, device=dist.mean.device, dtype=dist.mean.dtype)
-        return dist.mean + dist.stddev * eps
+    def sample(self, dist, deterministic: bool, generator: torch.Generator | None = None,
+               exploration: torch.Tensor | None = None) -> torch.Tensor:
+        """Actions from ``dist`` (the mode when ``deterministic``); ``exploration``: the noise matrices of
+        :meth:`draw_exploration` (gSDE), else the head draws fresh noise from ``generator``."""
+        return self.head.sample(dist, deterministic, generator, exploration)
+
+    def draw_exploration(self, num_envs: int, generator: torch.Generator | None) -> torch.Tensor | None:
+        """Exploration noise that training holds across steps (gSDE's matrices ``[B, latent, actions]``), else None."""
+        return self.head.draw_exploration(num_envs, self.actor[0].out_features, generator, self._device)  # type: ignore[arg-type]
 
     def env_action(self, action: torch.Tensor) -> np.ndarray:
         """The action as the env takes it (numpy; Discrete and MultiDiscrete indices shifted by the space's
         start, MultiBinary as int8, continuous actions mapped from [-1, 1] if scaling)."""
-        out = action.cpu().numpy()
-        if self.discrete:
-            return out + int(self._start) if int(self._start) else out
-        if self.categories:
-            out = out.reshape(out.shape[0], *self._start.shape) + self._start
-            return out.astype(self.action_space.dtype)
-        if self.binary:
-            return out.reshape(out.shape[0], *self.action_space.shape).astype(np.int8)  # type: ignore[misc]  # MultiBinary
-        if self._scale is not None:
-            out = out * self._scale + self._center
-        return out.astype(np.float32)
+        return self.head.env_action(action)
 
     def log_prob(self, dist, action: torch.Tensor) -> torch.Tensor:
-        return dist.log_prob(action) if self.discrete or self.categories else dist.log_prob(action).sum(-1)
+        return self.head.log_prob(dist, action)
 
     def entropy(self, dist) -> torch.Tensor:
-        return dist.entropy() if self.discrete or self.categories else dist.entropy().sum(-1)
+        return self.head.entropy(dist)
 
     @torch.no_grad()
     def act(self, obs, state: PolicyState | None, episode_start, deterministic: bool = False,
@@ -256,14 +229,9 @@ class ActorCritic(nn.Module):
     def _dist(self, features: torch.Tensor, validate: bool | None = None):
         """The action distribution of ``features``; ``validate=False`` skips torch's argument checks (the
         update's hot path, whose loss is checked for NaN/inf anyway)."""
-        out = self.actor(features).float()  # fp32 logits / means under autocast
-        if self.discrete:
-            return Categorical(logits=out, validate_args=validate)
-        if self.categories:
-            return MultiCategorical(out, self.categories, validate_args=validate)
-        if self.binary:
-            return Bernoulli(logits=out, validate_args=validate)
-        return Normal(out, self.log_std.exp().expand_as(out), validate_args=validate)
+        latent = self.actor[:-1](features)
+        out = self.actor[-1](latent).float()  # fp32 logits / means under autocast
+        return self.head.dist(out, latent, getattr(self, "log_std", None), validate)
 
     @property
     def log_std_ref(self) -> torch.Tensor:

@@ -70,6 +70,13 @@ class ModelConfig:
     """Hidden layer of the actor and critic heads; 0 means the hidden size H."""
     log_std_init: float = 0.0
     """Initial log-std of the Gaussian policy (continuous actions), state independent as in the code."""
+    gsde: bool = False
+    """Continuous actions: generalised state-dependent exploration (gSDE, as in Stable-Baselines3) instead of a
+    state-independent std: the action is ``mean + latent @ W``, ``W`` a noise matrix per env over the actor's
+    last hidden layer, redrawn every ``gsde_sample_freq`` steps (dpfrl.models.action_heads; beyond the paper)."""
+    gsde_sample_freq: int = 4
+    """gSDE: steps between redraws of the noise matrices in training rollouts (0: once per rollout; the
+    matrices are also redrawn at every rollout's start). Acting outside training redraws them every step."""
     action_scaling: bool = False
     """Continuous actions: the Gaussian lives in [-1, 1] units mapped affinely onto the Box bounds before the
     env sees it (an option beyond the paper, whose policy acts in raw units; see docs)."""
@@ -98,7 +105,8 @@ class ModelConfig:
     """DVRL's own settings (DVRL only): K, the latent size, resampling."""
 
     def __post_init__(self) -> None:
-        for name, low in (("hidden_size", 1), ("action_encoding", 1), ("head_hidden", 0), ("image_size", 0)):
+        for name, low in (("hidden_size", 1), ("action_encoding", 1), ("head_hidden", 0), ("image_size", 0),
+                          ("gsde_sample_freq", 0)):
             check_int(f"model.{name}", getattr(self, name), low, error=ValueError)
         sizes = self.obs_hidden
         if not isinstance(sizes, (tuple, list)) or not sizes or not all(is_int(v) and v >= 1 for v in sizes):

@@ -85,14 +85,15 @@ def initial_actor_state(model: ActorCritic, obs: torch.Tensor) -> ActorState:
 
 
 def act(model: ActorCritic, state: ActorState, noise: StepNoise | None, generator: torch.Generator | None,
-        deterministic: bool = False) -> tuple[StepOutput, torch.Tensor, ActorState]:
+        deterministic: bool = False, exploration: torch.Tensor | None = None) -> tuple[StepOutput, torch.Tensor, ActorState]:
     """One policy step: ``(output, action, state)``; the returned state holds the action as the previous action.
 
-    The step runs under the caller's grad mode (training keeps its graph); the action is sampled without one.
+    The step runs under the caller's grad mode (training keeps its graph); the action is sampled without one
+    (``exploration``: held gSDE noise matrices, :meth:`~dpfrl.models.actor_critic.ActorCritic.draw_exploration`).
     """
     out = model.step(state.policy, state.obs, state.episode_start, noise)
     with torch.no_grad():
-        action = model.sample(out.dist, deterministic, generator)
+        action = model.sample(out.dist, deterministic, generator, exploration)
     return out, action, dataclasses.replace(state, policy=model.with_action(out.state, action))
 
 

@@ -71,7 +71,12 @@ class AlgoConfig:
     num_epochs: int = 4
     """PPO: epochs per rollout."""
     num_minibatches: int = 4
-    """PPO: minibatches per epoch; each is a set of whole env sequences."""
+    """PPO: minibatches per epoch; each is a set of env sequences (whole rollouts, or ``sequence_length`` chunks)."""
+    sequence_length: int = 0
+    """PPO: cut each env's rollout into sequences of this many steps (a divisor of num_steps), each re-run from
+    the belief the policy held at its first step during collection, so that long rollouts give many minibatches
+    (as sb3-contrib's RecurrentPPO does with its batch size); 0 (default): whole rollouts, re-run from the
+    rollout-start belief."""
     normalize_advantages: bool = True
     """PPO: normalise advantages per minibatch."""
     time_limit: str = "bootstrap"
@@ -88,6 +93,7 @@ class AlgoConfig:
         check(self.optimizer in ("rmsprop", "adam"), f"algo.optimizer: expected rmsprop or adam, got {self.optimizer!r}")
         for name in ("num_envs", "num_steps", "bptt_steps", "num_epochs", "num_minibatches"):
             check_int(f"algo.{name}", getattr(self, name), 1)
+        check_int("algo.sequence_length", self.sequence_length, 0)
         for name in ("gamma", "gae_lambda"):
             check_number(f"algo.{name}", getattr(self, name), lambda v: 0.0 <= v <= 1.0, expected="a number in [0, 1]")
         check_number("algo.rms_alpha", self.rms_alpha, lambda v: 0.0 <= v < 1.0, expected="a number in [0, 1)")
@@ -97,8 +103,24 @@ class AlgoConfig:
             check_number(f"algo.{name}", getattr(self, name), lambda v: v >= 0, expected="a number finite and >= 0")
         check(self.name != "a2c" or self.bptt_steps % self.num_steps == 0,
               f"algo.bptt_steps: expected a multiple of num_steps={self.num_steps}, got {self.bptt_steps}")
-        check(self.num_envs % self.num_minibatches == 0 or self.name != "ppo",
-              f"algo.num_minibatches: must divide num_envs={self.num_envs}, got {self.num_minibatches}")
+        check(self.sequence_length == 0 or self.name == "ppo",
+              f"algo.sequence_length={self.sequence_length} applies to PPO only; set it to 0 for {self.name!r}")
+        check(self.sequence_length == 0 or self.num_steps % self.sequence_length == 0,
+              f"algo.sequence_length: expected a divisor of num_steps={self.num_steps}, got {self.sequence_length}")
+        check(self.num_sequences % self.num_minibatches == 0 or self.name != "ppo",
+              f"algo.num_minibatches: must divide the {self.num_sequences} sequences of a rollout "
+              f"(num_envs={self.num_envs}{self._chunks_text}), got {self.num_minibatches}")
+
+    @property
+    def num_sequences(self) -> int:
+        """PPO: sequences per rollout (envs x chunks of ``sequence_length`` steps)."""
+        return self.num_envs * (self.num_steps // self.sequence_length if self.sequence_length else 1)
+
+    @property
+    def _chunks_text(self) -> str:
+        if not self.sequence_length:
+            return ""
+        return f" x {self.num_steps // self.sequence_length} chunks of sequence_length={self.sequence_length}"
 
     @property
     def window_rollouts(self) -> int:

@@ -6,7 +6,9 @@ drawn ahead for the next rollout's first step, and the episode statistics. An en
 (``env.send``) while the policy computes the next group's actions, and ``env.recv`` collects them; after the
 last step, a group's look-ahead value is computed while the later groups' games still run. Any other env is
 one group that ``recv`` steps. The belief noise of a step is drawn for all envs at once; each group then
-samples its actions, in group order, so a grouped and a plain env give the same rollouts.
+samples its actions, in group order, so a grouped and a plain env give the same rollouts. A gSDE policy's noise
+matrices (``model.gsde``) are drawn at each rollout's first step and every ``model.gsde_sample_freq`` steps, so
+a checkpoint (always between rollouts) needs none of them.
 
 Encoder BatchNorm (``model.encoder_batchnorm``): the acting steps run in the model's train mode, so they
 normalise with the statistics of the step's envs (of each group, for a grouped env) and, in 'standard' mode,
@@ -27,7 +29,7 @@ import torch
 from dpfrl.belief.noise import StepNoise
 from dpfrl.envs.grouped import join_groups
 from dpfrl.models.actor_critic import ActorCritic, record_step
-from dpfrl.models.state import detach_state, select_envs
+from dpfrl.models.state import cat_envs, detach_state, select_envs
 from dpfrl.networks.batchnorm import frozen_running_stats
 from dpfrl.perf.precision import Precision
 from dpfrl.training.acting import ActorState, act, as_tensor, initial_actor_state, observe
@@ -58,18 +60,22 @@ def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
 
 class Collector:
     """Collects rollouts of ``num_steps`` steps from ``env`` with ``model``; ``keep_graph`` records the acting
-    graph in ``Rollout.graph`` (A2C with a one-rollout window uses it instead of re-running the steps)."""
+    graph in ``Rollout.graph`` (A2C with a one-rollout window uses it instead of re-running the steps);
+    ``chunk_steps`` L > 0 records the policy state before steps L, 2L, ... in ``Rollout.chunk_states``."""
 
     def __init__(self, model: ActorCritic, env: gym.vector.VectorEnv, num_steps: int, reward_scale: float,
                  generator: torch.Generator, device: torch.device, keep_graph: bool, seed: int | None,
-                 reward_norm: RewardNormalizer | None = None, precision: Precision | None = None):
+                 reward_norm: RewardNormalizer | None = None, precision: Precision | None = None,
+                 chunk_steps: int = 0):
         self.model, self.env, self.num_steps, self.reward_scale = model, env, num_steps, reward_scale
+        self.chunk_steps = chunk_steps
         self.precision = precision or Precision("fp32", device)
         self.reward_norm = reward_norm
         self.generator, self.device, self.keep_graph = generator, device, keep_graph
         self.num_envs = env.num_envs
         self.stats = EpisodeStats(self.num_envs)
         self.pending_noise: StepNoise | None = None
+        self.exploration: torch.Tensor | None = None  # gSDE's noise matrices, redrawn within each rollout
         obs, _ = env.reset(seed=seed)
         self.state: ActorState = initial_actor_state(model, as_tensor(obs, device))
 
@@ -98,11 +104,16 @@ class Collector:
         env: Any = self.env if hasattr(self.env, "groups") else _WholeEnv(self.env)  # a GroupedEnv or _WholeEnv
         groups = [self.state.select(sl) for sl in env.groups]
         noise = self._take_noise()
+        self._redraw_exploration(0)
         acted = [self._act_group(env, g, groups, noise) for g in range(len(groups))]
         values = []
         for t in range(self.num_steps):
             more = t + 1 < self.num_steps
             next_noise = self._take_noise() if more else None
+            if more:
+                self._redraw_exploration(t + 1)
+                if self.chunk_steps and (t + 1) % self.chunk_steps == 0:
+                    builder.add_chunk_state(cat_envs([group.policy for group in groups]))
             if not more:  # the look-ahead step's noise, kept for the next rollout's first step
                 self.pending_noise = self.model.draw_noise(self.num_envs, self.generator)
             results, next_acted = [], []
@@ -123,7 +134,8 @@ class Collector:
         """One policy step for group ``g``; its actions go to the env at once (``env.send``)."""
         group = groups[g]
         noise = None if noise is None else select_envs(noise, env.groups[g])
-        out, action, groups[g] = act(self.model, group, noise, self.generator)
+        exploration = None if self.exploration is None else self.exploration[env.groups[g]]
+        out, action, groups[g] = act(self.model, group, noise, self.generator, exploration=exploration)
         env.send(self.model.env_action(action), g)
         graph: dict[str, list[torch.Tensor]] = {}
         if self.keep_graph:
@@ -148,6 +160,13 @@ class Collector:
             reward = self.reward_norm(reward, terminated | truncated)
         builder.add(noise, **joined, rewards=as_tensor(reward, self.device, self.model.log_std_ref.dtype),
                     terminated=as_tensor(terminated, self.device), truncated=as_tensor(truncated, self.device))
+
+    def _redraw_exploration(self, t: int) -> None:
+        """gSDE: new noise matrices for every env at the rollout's first step and every
+        ``model.gsde_sample_freq`` steps after it (0: the first step only); a no-op for other policies."""
+        freq = self.model.config.gsde_sample_freq
+        if t == 0 or (freq > 0 and t % freq == 0):
+            self.exploration = self.model.draw_exploration(self.num_envs, self.generator)
 
     def _take_noise(self) -> StepNoise | None:
         noise = self.pending_noise if self.pending_noise is not None else self.model.draw_noise(self.num_envs, self.generator)

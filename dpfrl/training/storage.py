@@ -42,6 +42,9 @@ class Rollout:
     """Transient: the acting graph's log-probs, entropies and values (fused A2C); never checkpointed."""
     diagnostics: dict[str, torch.Tensor] | None = None
     """Transient: the acting steps' belief diagnostics ``{name: [T, B]}`` (particle cores); never checkpointed."""
+    chunk_states: list[PolicyState] | None = None
+    """Transient: the policy state before steps L, 2L, ... (PPO's ``sequence_length`` L; step 0's is
+    ``start_state``), detached; never checkpointed."""
 
     def mean_diagnostics(self) -> dict[str, float]:
         """The belief diagnostics averaged over the rollout's steps and envs (one device sync)."""
@@ -55,7 +58,7 @@ class Rollout:
         out: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in ("graph", "diagnostics"):
+            if f.name in TRANSIENT:
                 continue
             if f.name == "start_state":
                 out.update({f"start_state.{k}": v for k, v in state_to_tensors(value).items()})
@@ -70,8 +73,12 @@ class Rollout:
     def from_tensors(cls, data: dict[str, Any], state_template: PolicyState) -> Rollout:
         state = {k[len("start_state.") :]: v for k, v in data.items() if k.startswith("start_state.")}
         noise = StepNoise(data["noise.transition"], data["noise.uniforms"]) if "noise.transition" in data else None
-        plain = {f.name: data[f.name] for f in fields(cls) if f.name not in ("start_state", "noise", "graph", "diagnostics")}
+        plain = {f.name: data[f.name] for f in fields(cls) if f.name not in ("start_state", "noise", *TRANSIENT)}
         return cls(start_state=tensors_to_state(state_template, state), noise=noise, **plain)
+
+
+TRANSIENT = ("graph", "diagnostics", "chunk_states")
+"""Rollout fields a checkpoint leaves out."""
 
 
 class RolloutBuilder:
@@ -81,6 +88,11 @@ class RolloutBuilder:
         self.start_state, self.prev_done = detach_state(start_state), prev_done.clone()
         self.steps: dict[str, list[torch.Tensor]] = {}
         self.noise: list[StepNoise] = []
+        self.chunk_states: list[PolicyState] = []
+
+    def add_chunk_state(self, state: PolicyState) -> None:
+        """The policy state before the next step, which starts a PPO sequence chunk."""
+        self.chunk_states.append(detach_state(state))
 
     def add(self, noise: StepNoise | None, **step: torch.Tensor) -> None:
         for key, value in step.items():
@@ -94,7 +106,8 @@ class RolloutBuilder:
         noise = None
         if self.noise:
             noise = StepNoise(torch.stack([n.transition for n in self.noise]), torch.stack([n.uniforms for n in self.noise]))
-        return Rollout(self.start_state, self.prev_done, values=values, noise=noise, **s)  # type: ignore[arg-type]
+        return Rollout(self.start_state, self.prev_done, values=values, noise=noise,
+                       chunk_states=self.chunk_states or None, **s)  # type: ignore[arg-type]
 
 
 def concat_window(window: list[Rollout]) -> tuple[PolicyState, torch.Tensor, torch.Tensor, torch.Tensor, StepNoise | None]:

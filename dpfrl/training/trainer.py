@@ -100,7 +100,8 @@ class Trainer:
         reward_norm = RewardNormalizer(a.num_envs, a.gamma) if a.normalize_reward else None
         self.collector = Collector(self.model, self.env, a.num_steps, a.reward_scale, self.generator, self.device,
                                    keep_graph=self.algorithm.keeps_acting_graph(a), seed=config.seed,
-                                   reward_norm=reward_norm, precision=self.precision)
+                                   reward_norm=reward_norm, precision=self.precision,
+                                   chunk_steps=a.sequence_length if a.name == "ppo" else 0)
         self.validation = None
         e = config.env
         if e.validation_envs:
