@@ -1,4 +1,4 @@
-"""The velocity-masked POMDP benchmark: our GRU and DPFRL with the ``generic`` preset beside sb3-contrib's
+"""The velocity-masked POMDP benchmark: our GRU, LSTM and DPFRL with the automatic defaults beside sb3-contrib's
 RecurrentPPO with rl-baselines3-zoo's ppo_lstm settings, in one invocation.
 
     python benchmarks/peer_pomdp.py --env CartPoleNoVel-v1 --seeds 0,1,2 --steps 100000 [--eval-episodes 20]
@@ -6,7 +6,9 @@ RecurrentPPO with rl-baselines3-zoo's ppo_lstm settings, in one invocation.
                                     [--set algo.gamma=0.98 ...]
 
 For each seed the models take turns (``--models`` order), so a machine whose speed drifts weighs them alike.
-Ours: ``dpfrl.train(env, model, total_steps=--steps, seed)`` with the ``generic`` preset, then the same
+Ours: ``dpfrl.train(env, model, total_steps=--steps, seed)`` with the env's default preset (``generic`` for
+CartPoleNoVel's discrete actions, ``generic-continuous`` for the Box actions of PendulumNoVel and
+MountainCarContinuousNoVel), then the same
 evaluation protocol as the peer's below (``--eval-episodes`` deterministic episodes with fresh beliefs, on an
 env seeded apart from training: our evaluation seed 12345), with training and evaluation wall-clock.
 ``--set KEY=VALUE`` (repeatable, VALUE in JSON as for ``dpfrl train --set``) changes the preset for our models
@@ -58,6 +60,13 @@ ZOO_PPO_LSTM: dict[str, dict[str, Any]] = {
         "batch_size": 256, "gae_lambda": 0.8, "gamma": 0.98, "n_epochs": 20, "ent_coef": 0.0,
         "learning_rate": "lin_0.001", "clip_range": "lin_0.2", "policy_kwargs": _POLICY_KWARGS,
     },
+    "MountainCarContinuousNoVel-v0": {
+        "normalize": True, "n_envs": 8, "n_timesteps": 300_000, "policy": "MlpLstmPolicy", "batch_size": 256,
+        "n_steps": 1024, "gamma": 0.9999, "learning_rate": 7.77e-05, "ent_coef": 0.00429, "clip_range": 0.1,
+        "n_epochs": 10, "gae_lambda": 0.9, "max_grad_norm": 5, "vf_coef": 0.19, "use_sde": True, "sde_sample_freq": 8,
+        "policy_kwargs": {"log_std_init": 0.0, "ortho_init": False, "lstm_hidden_size": 32, "enable_critic_lstm": True,
+                          "net_arch": {"pi": [64], "vf": [64]}},
+    },
     "PendulumNoVel-v1": {
         "normalize": True, "n_envs": 4, "n_timesteps": 100_000, "policy": "MlpLstmPolicy", "n_steps": 1024,
         "gae_lambda": 0.95, "gamma": 0.9, "n_epochs": 10, "ent_coef": 0.0, "learning_rate": 1e-3,
@@ -81,7 +90,8 @@ def _policy_kwargs(spec: dict[str, Any]) -> dict[str, Any]:
     import torch.nn as nn
 
     kwargs = copy.deepcopy(spec)
-    kwargs["activation_fn"] = {"relu": nn.ReLU, "tanh": nn.Tanh}[kwargs["activation_fn"]]
+    if "activation_fn" in kwargs:  # absent: sb3's default (Tanh)
+        kwargs["activation_fn"] = {"relu": nn.ReLU, "tanh": nn.Tanh}[kwargs["activation_fn"]]
     return kwargs
 
 
@@ -202,16 +212,24 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--models", default="recurrent-ppo,gru,dpfrl",
-                        help="comma-separated: recurrent-ppo (the peer) and any of our models (generic preset)")
+                        help="comma-separated: recurrent-ppo (the peer) and any of our models (the env's default preset)")
     parser.add_argument("--json", default=None, help="write all runs here (must not exist)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="a generic-preset override for our models (VALUE in JSON), e.g. algo.gamma=0.98")
+                        help="a preset override for our models (VALUE in JSON), e.g. algo.gamma=0.98")
     return parser.parse_args(argv)
 
 
-def parse_overrides(flags: list[str], models: list[str]) -> dict[str, Any]:
-    """``["algo.gamma=0.98"]`` -> ``{"algo.gamma": 0.98}``: applied to the generic preset of each of our ``models``
-    as ``dpfrl train --set`` applies them, and read back typed; raises ValueError with one line naming the flag."""
+def default_preset_of(env_id: str) -> str:
+    """The preset ``dpfrl.train(env_id)`` trains with (chosen from the env's action space)."""
+    from dpfrl.experiments.runspec import RunSpec, spec_preset
+
+    return spec_preset(RunSpec(None, None, None, env=env_id))
+
+
+def parse_overrides(flags: list[str], models: list[str], env_id: str = "CartPoleNoVel-v1") -> dict[str, Any]:
+    """``["algo.gamma=0.98"]`` -> ``{"algo.gamma": 0.98}``: applied to the default preset of ``env_id`` for each of
+    our ``models`` as ``dpfrl train --set`` applies them, and read back typed; raises ValueError with one line
+    naming the flag."""
     from dpfrl.errors import ConfigError
     from dpfrl.experiments.presets import resolve
     from dpfrl.training.config import apply_overrides
@@ -219,7 +237,7 @@ def parse_overrides(flags: list[str], models: list[str]) -> dict[str, Any]:
     data: dict[str, Any] = {}
     for model in [m for m in models if m != "recurrent-ppo"] or ["gru"]:
         try:
-            data = apply_overrides(resolve("generic", model), flags).to_dict()
+            data = apply_overrides(resolve(default_preset_of(env_id), model), flags).to_dict()
         except (ConfigError, ValueError) as exc:
             raise ValueError(f"--set: {exc}") from None
     out: dict[str, Any] = {}
@@ -248,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     models = [m for m in args.models.split(",") if m.strip()]
     try:
-        overrides = parse_overrides(args.overrides, models)
+        overrides = parse_overrides(args.overrides, models, args.env)
     except ValueError as exc:
         print(f"peer_pomdp: {exc}", file=sys.stderr)
         return 2
@@ -268,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                 runs.append(run_ours(args.env, model, seed, steps, args.eval_episodes, args.threads, overrides))
             print(json.dumps({k: v for k, v in runs[-1].items() if k != "eval_returns"}), flush=True)
     summary = {"env": args.env, "peer": "sb3_contrib.RecurrentPPO, rl-baselines3-zoo ppo_lstm hyperparameters",
-               "ours": "dpfrl generic preset", "overrides": overrides, "requested_steps": steps, "seeds": seeds,
+               "ours": f"dpfrl {default_preset_of(args.env)} preset", "overrides": overrides, "requested_steps": steps, "seeds": seeds,
                "eval_episodes": args.eval_episodes,
                "threads": args.threads, "by_model": _by_model(runs), "runs": runs}
     print(json.dumps(summary["by_model"]), flush=True)
