@@ -58,8 +58,10 @@ import torch
 from dpfrl.checks import check_int
 from dpfrl.envs.factory import ENV_FAMILIES, canonical_env_name, check_gym_id, env_class
 from dpfrl.errors import EXIT_NON_FINITE, ConfigError, EnvError, NonFiniteError
+from dpfrl.experiments.lifecycle import run_training
 from dpfrl.experiments.popgym import is_popgym, max_mean_episodic_return
-from dpfrl.experiments.runspec import RunSpec, resolve_config, run_training, spec_preset
+from dpfrl.experiments.run_dir import default_run_dir, env_label, read_json, saved_preset
+from dpfrl.experiments.runspec import RunSpec, resolve_config, spec_preset
 from dpfrl.models.actor_critic import ActorCritic, PolicyState
 from dpfrl.training.checkpoint import checkpoint_config, find_checkpoint, load_checkpoint
 from dpfrl.training.config import TrainConfig, stored_config
@@ -297,7 +299,7 @@ def train(env: Any, model: str = "dpfrl", algo: str | None = None, total_steps: 
     spec = RunSpec(preset, model, algo, seed, total_steps, env=env_name,
                    overrides=tuple(env_flags + _override_flags(overrides)))
     config, preset = resolve_config(spec), spec_preset(spec)
-    path = Path(run_dir) if run_dir is not None else Path("runs") / f"{_slug(env_name)}-{model}-{config.algo.name}-s{config.seed}"
+    path = Path(run_dir) if run_dir is not None else default_run_dir(env_label(env_name), model, config)
     code = run_training(config, path, None, progress, preset, overwrite=overwrite)
     summary = json.loads(read_text(path / "summary.json"))
     if code == EXIT_NON_FINITE:
@@ -370,10 +372,6 @@ def _override_flags(overrides: dict[str, Any]) -> list[str]:
     return flags
 
 
-def _slug(env_name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "-", env_name.removeprefix("gym:")).strip("-")
-
-
 # ----------------------------------------------------------------------------- load
 def load(run_dir: str | Path, env: Any = None, device: str = "cpu", seed: int = 0) -> Run:
     """The run in ``run_dir`` (or a checkpoint file) with its trained policy.
@@ -423,16 +421,8 @@ def load(run_dir: str | Path, env: Any = None, device: str = "cpu", seed: int = 
                        "dpfrl.load(run_dir, env=make_env)")
     model, config, _ = load_policy(path, device=device)
     run_root = path if path.is_dir() else path.parent.parent
-    summary = _read_json(run_root / "summary.json")
-    preset = _read_json(run_root / "config.json").get("preset")
-    return Run(config, run_root, summary, Policy(model, seed=seed), preset)
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
+    summary = read_json(run_root / "summary.json") or {}
+    return Run(config, run_root, summary, Policy(model, seed=seed), saved_preset(run_root))
 
 
 # ----------------------------------------------------------------------------- POPGym

@@ -27,21 +27,20 @@ from dpfrl.errors import (
     RunDirError,
     is_storage_error,
 )
+from dpfrl.experiments.lifecycle import run_training
 from dpfrl.experiments.popgym import is_popgym, max_mean_episodic_return
-from dpfrl.experiments.runspec import (
-    RunSpec,
+from dpfrl.experiments.run_dir import (
     check_resume_dir,
-    check_run_dir,
+    default_run_dir,
+    differing_part,
     final_evaluation_pending,
+    flag_label,
     read_run_config,
-    resolve_config,
     resumed_config_text,
-    run_training,
-    spec_preset,
-    spec_preset_choice,
 )
+from dpfrl.experiments.runspec import RunSpec, resolve_config, spec_preset, spec_preset_choice
 from dpfrl.training.checkpoint import checkpoint_config, load_checkpoint
-from dpfrl.training.config import apply_overrides, check_seed, stored_config
+from dpfrl.training.config import TrainConfig, apply_overrides, check_seed, stored_config
 from dpfrl.training.files import RunLock, atomic_write
 
 __all__ = ["main"]
@@ -204,9 +203,7 @@ def cmd_train(args) -> int:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
     model = args.model or config.model.kind
-    label = args.preset if not args.env else args.env.replace(":", "-").replace("/", "-")
-    run_dir = args.run_dir if args.run_dir is not None else Path("runs") / f"{label}-{model}-{config.algo.name}-s{config.seed}"
-    check_run_dir(run_dir, args.overwrite)
+    run_dir = args.run_dir if args.run_dir is not None else default_run_dir(flag_label(args.preset, args.env), model, config)
     return run_training(config, run_dir, None, not args.no_progress, spec_preset(spec), overwrite=args.overwrite)
 
 
@@ -227,26 +224,33 @@ def _resume_locked(args, run_dir: Path, lock: RunLock) -> int:
     data = load_checkpoint(run_dir)
     saved = stored_config(checkpoint_config(data))
     if dataclasses.replace(recorded, total_steps=saved.total_steps) != saved:
-        part = next((p for p in ("model", "env", "algo", "seed", "precision") if getattr(recorded, p) != getattr(saved, p)), "run")
+        part = differing_part(recorded, saved, ("model", "env", "algo", "seed", "precision")) or "run"
         raise CheckpointError(f"{run_dir}/checkpoints/last.pt: a {saved.model.kind} checkpoint whose {part} config "
                               f"differs from {run_dir}/config.json ({recorded.model.kind}); refusing to mix two runs")
     config = dataclasses.replace(saved, total_steps=recorded.total_steps)
     if args.total_steps is not None:
         config = apply_overrides(config, [f"total_steps={args.total_steps}"])
-    if args.preset is not None or args.model or args.algo or args.overrides or args.env or args.wrappers:
-        if args.preset is None and args.env is None and not (args.model or args.algo or args.wrappers):
-            wanted = apply_overrides(saved, args.overrides)  # --set alone: on top of the saved config
-        else:
-            wanted = resolve_config(spec_from_args(args), check_options=False)  # a mismatch is reported below
-        for part in ("env", "model", "algo", "precision"):
-            if getattr(wanted, part) != getattr(saved, part):
-                raise ConfigError(f"checkpoint {run_dir}: its {part} config differs from the flags; "
-                                  f"drop the flags to resume as saved")
+    _check_resume_flags(args, run_dir, saved)
     if int(data["step"]) >= config.total_steps and not final_evaluation_pending(run_dir):
         raise ConfigError(f"run {run_dir} already reached {data['step']} steps; raise --total-steps to continue")
     return run_training(config, run_dir, data, not args.no_progress, fields.get("preset"),
                         config_text=resumed_config_text(text, fields, config), lock=lock,
                         repair_metrics=args.repair_metrics)
+
+
+def _check_resume_flags(args, run_dir: Path, saved: TrainConfig) -> None:
+    """Refuse ``--resume`` flags whose env, model, algo or precision config differs from the checkpoint's
+    (``saved``); ``--set`` alone applies on top of the saved config."""
+    if not (args.preset is not None or args.model or args.algo or args.overrides or args.env or args.wrappers):
+        return
+    if args.preset is None and args.env is None and not (args.model or args.algo or args.wrappers):
+        wanted = apply_overrides(saved, args.overrides)  # --set alone: on top of the saved config
+    else:
+        wanted = resolve_config(spec_from_args(args), check_options=False)  # a mismatch is reported below
+    part = differing_part(wanted, saved, ("env", "model", "algo", "precision"))
+    if part is not None:
+        raise ConfigError(f"checkpoint {run_dir}: its {part} config differs from the flags; "
+                          f"drop the flags to resume as saved")
 
 
 # ----- eval -----
@@ -307,7 +311,6 @@ def cmd_demo(args) -> int:
                       if not (k == "total_steps" and args.total_steps is not None))  # --total-steps wins
     config = resolve_config(RunSpec(DEMO["preset"], "dpfrl", DEMO["algo"], seed=0, total_steps=args.total_steps,
                                     overrides=overrides))
-    check_run_dir(args.run_dir, args.overwrite)
     code = run_training(config, args.run_dir, None, True, DEMO["preset"], overwrite=args.overwrite)
     if code != 0:
         return code

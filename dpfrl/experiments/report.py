@@ -39,6 +39,7 @@ import numpy as np
 
 from dpfrl.errors import ConfigError
 from dpfrl.experiments.popgym import is_popgym, mmer
+from dpfrl.experiments.run_dir import has_run_files, read_json
 
 __all__ = ["Group", "Run", "add_parser", "build_groups", "cmd_report", "find_runs", "model_name", "write_report"]
 
@@ -63,23 +64,19 @@ class ReportError(ConfigError):
 
 
 # ----------------------------------------------------------------------------- runs
-def is_run_dir(path: Path) -> bool:
-    return path.is_dir() and (path / "config.json").is_file() and (path / "metrics.jsonl").is_file()
-
-
 def find_runs(paths: list[Path]) -> list[Path]:
     """Run directories named by ``paths`` (each a run directory or a directory with runs below it)."""
     found: list[Path] = []
     for path in map(Path, paths):
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such run or sweep directory")
-        if is_run_dir(path):
+        if has_run_files(path):
             found.append(path)
             continue
         if not path.is_dir() or (path / "config.json").exists():
             raise ReportError(f"{path}: not a run directory (a run directory holds config.json and metrics.jsonl)")
         below = sorted(c.parent for c in path.rglob("config.json")
-                       if is_run_dir(c.parent) and not any(p.startswith(".") for p in c.relative_to(path).parts))
+                       if has_run_files(c.parent) and not any(p.startswith(".") for p in c.relative_to(path).parts))
         if not below:
             raise ReportError(f"{path}: no run directories (config.json + metrics.jsonl) in it or below it")
         found.extend(below)
@@ -219,13 +216,7 @@ def load_run(path: Path) -> Run:
     except ValueError as exc:
         raise ReportError(str(exc)) from None
     config = _normalise(config)
-    summary = None
-    if (path / "summary.json").exists():
-        try:
-            summary = json.loads((path / "summary.json").read_text())
-        except json.JSONDecodeError:
-            summary = None
-    return Run(path, config, metrics, summary)
+    return Run(path, config, metrics, read_json(path / "summary.json"))
 
 
 def _normalise(config: dict[str, Any]) -> dict[str, Any]:

@@ -1,7 +1,7 @@
 """``dpfrl sweep``: a grid of runs (presets x models x seeds x varied overrides) as Ray Tune trials.
 
 Each trial is one ordinary run directory, ``OUT/<preset>/<model>/s<seed>[/<vary-tag>]``, trained by the same
-code as ``dpfrl train`` (:func:`dpfrl.experiments.runspec.run_training`), so every trial has the usual config.json, metrics.jsonl,
+code as ``dpfrl train`` (:func:`dpfrl.experiments.lifecycle.run_training`), so every trial has the usual config.json, metrics.jsonl,
 tb/, checkpoints/last.pt, summary.json and learning_curve.png. Running the same sweep again skips the
 finished trials (summary.json says ``finished`` at ``step >= total_steps``), resumes the interrupted ones
 from their checkpoints and starts the rest; a run directory whose env, model, algo or seed differ from the
@@ -27,7 +27,9 @@ from typing import Any
 
 from dpfrl.checks import check_int, check_number, is_int
 from dpfrl.errors import EXIT_FINISHED, EXIT_INTERRUPTED, ConfigError
-from dpfrl.experiments.runspec import RunSpec, check_run_dir, resolve_config, run_training
+from dpfrl.experiments.lifecycle import run_training
+from dpfrl.experiments.run_dir import check_run_dir, config_fields, differing_part, read_json
+from dpfrl.experiments.runspec import RunSpec, resolve_config
 from dpfrl.training.config import TrainConfig, config_from_dict, stored_config
 
 __all__ = ["Grid", "Trial", "add_parser", "cmd_sweep", "expand", "load_grid_file", "ray_trial_result", "run_trial"]
@@ -284,12 +286,8 @@ def expand(grid: Grid, out: Path, device: str | None = None) -> list[Trial]:
 
 
 # ----------------------------------------------------------------------------- trial state
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    return data if isinstance(data, dict) else None
+TRIAL_PARTS = ("env", "model", "algo", "seed")
+"""The config sections in which a run directory's run must equal its trial's."""
 
 
 def trial_state(run_dir: Path, config: TrainConfig) -> str:
@@ -297,24 +295,27 @@ def trial_state(run_dir: Path, config: TrainConfig) -> str:
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise FileExistsError(f"{run_dir} is a file, not a run directory; remove it or use another --out")
-    saved = _read_json(run_dir / "config.json")
+    saved = read_json(run_dir / "config.json")
     if saved is not None:
-        saved.pop("preset", None)
-        saved.pop("format", None)
-        try:
-            saved_config = stored_config(saved)
-        except ConfigError as exc:
-            raise ConfigError(f"{run_dir}/config.json: unreadable config ({exc}); remove the directory or use another --out") from None
-        for part in ("env", "model", "algo", "seed"):
-            if getattr(saved_config, part) != getattr(config, part):
-                raise ConfigError(f"{run_dir} holds a run whose {part} config differs from this sweep's trial; "
-                                  f"remove it or use another --out")
-    summary = _read_json(run_dir / "summary.json")
+        _check_same_trial(run_dir, saved, config)
+    summary = read_json(run_dir / "summary.json")
     if summary is not None and summary.get("status") == "finished" and int(summary.get("step", 0)) >= config.total_steps:
         return "finished"
     if (run_dir / "checkpoints" / "last.pt").exists():
         return "resume"
     return "new"
+
+
+def _check_same_trial(run_dir: Path, fields: dict[str, Any], config: TrainConfig) -> None:
+    """Refuse a run directory whose config.json (``fields``) is not this trial's run."""
+    try:
+        saved = stored_config(config_fields(fields))
+    except ConfigError as exc:
+        raise ConfigError(f"{run_dir}/config.json: unreadable config ({exc}); remove the directory or use another --out") from None
+    part = differing_part(saved, config, TRIAL_PARTS)
+    if part is not None:
+        raise ConfigError(f"{run_dir} holds a run whose {part} config differs from this sweep's trial; "
+                          f"remove it or use another --out")
 
 
 def run_trial(params: dict[str, Any]) -> dict[str, Any]:
@@ -332,7 +333,7 @@ def run_trial(params: dict[str, Any]) -> dict[str, Any]:
             torch.set_num_threads(max(1, int(params["cpus"])))
         resume = load_checkpoint(run_dir) if state == "resume" else None
         code = run_training(config, run_dir, resume, False, params["preset"], overwrite=resume is None)
-    summary = _read_json(run_dir / "summary.json") or {}
+    summary = read_json(run_dir / "summary.json") or {}
     status = summary.get("status", "failed") if code in (EXIT_FINISHED, EXIT_INTERRUPTED) else "failed"
     return {"trial": params["name"], "run_dir": str(run_dir), "action": {"finished": "skipped", "resume": "resumed"}.get(state, "new"),
             "status": status, "step": summary.get("step"), "score": summary.get("score"),
