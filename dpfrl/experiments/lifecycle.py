@@ -79,28 +79,42 @@ def run_training(config: TrainConfig, run_dir: Path, resume: dict[str, Any] | No
         if resume is not None:
             repaired = check_resume_metrics(run_dir, resume, repair_metrics)
         trainer = Trainer(config, run_dir, resume=resume, progress=progress)  # validates everything first
-        config_path = run_dir / "config.json"
         if resume is None:
             run_dir.mkdir(parents=True, exist_ok=True)
             if own and lock is None:
                 lock = RunLock(run_dir)
-            check_run_dir(run_dir, overwrite)  # again, now that no other writer can change it
-            if overwrite:
-                _clear_run_dir(run_dir)
-            atomic_write(config_path, run_config_text(config, preset))
+            _write_new_run(config, run_dir, preset, overwrite)
         else:
-            if repaired is not None:
-                _repair_metrics(run_dir, *repaired)
-            remove_stale_temporaries(run_dir, run_dir / "checkpoints")
-            if config_text is None:
-                text, fields, _ = read_run_config(run_dir)
-                config_text = resumed_config_text(text, fields, config)
-            if read_text(config_path) != config_text:
-                atomic_write(config_path, config_text)
+            _prepare_resumed_run(config, run_dir, repaired, config_text)
         return _train_and_finish(trainer, config, run_dir, preset)
     finally:
         if own and lock is not None:
             lock.release()
+
+
+def _write_new_run(config: TrainConfig, run_dir: Path, preset: str | None, overwrite: bool) -> None:
+    """A new run's locked directory: checked again (no other writer can change it now), emptied for
+    ``overwrite``, and its config.json."""
+    check_run_dir(run_dir, overwrite)
+    if overwrite:
+        _clear_run_dir(run_dir)
+    atomic_write(run_dir / "config.json", run_config_text(config, preset))
+
+
+def _prepare_resumed_run(config: TrainConfig, run_dir: Path, repaired: tuple[str | None, int] | None,
+                         config_text: str | None) -> None:
+    """A resumed run's locked directory: metrics.jsonl cut back (``repaired``, from :func:`check_resume_metrics`),
+    the temporary files of killed writes removed, and config.json rewritten only when ``config_text`` differs
+    from it (default: :func:`~dpfrl.experiments.run_dir.resumed_config_text` of the file)."""
+    if repaired is not None:
+        _repair_metrics(run_dir, *repaired)
+    remove_stale_temporaries(run_dir, run_dir / "checkpoints")
+    if config_text is None:
+        text, fields, _ = read_run_config(run_dir)
+        config_text = resumed_config_text(text, fields, config)
+    config_path = run_dir / "config.json"
+    if read_text(config_path) != config_text:
+        atomic_write(config_path, config_text)
 
 
 def check_resume_metrics(run_dir: Path, data: dict[str, Any], repair: bool = False) -> tuple[str | None, int] | None:
@@ -159,35 +173,48 @@ def _train_and_finish(trainer, config: TrainConfig, run_dir: Path, preset: str |
     try:
         summary = trainer.train()
     except NonFiniteError as exc:
-        kept = (f"the last checkpoint, with finite parameters, is {run_dir / 'checkpoints' / 'last.pt'} at step "
-                f"{trainer.checkpoint_step}" if trainer.checkpoint_step is not None
-                else "no checkpoint was written (nothing to resume; rerun with --overwrite)")
-        _write_summary(summary_path, {"status": "non_finite", "exit_code": EXIT_NON_FINITE, "step": trainer.step,
-                                      "checkpoint_step": trainer.checkpoint_step, "error": str(exc)}, quiet=True)
-        print(f"dpfrl train: stopped at step {trainer.step} on a non-finite value: {exc}; {kept}", file=sys.stderr)
-        return EXIT_NON_FINITE
+        return _stopped_on_non_finite(trainer, run_dir, exc)
     except KeyboardInterrupt:  # before the trainer's signal handlers were installed
-        _write_summary(summary_path, {"status": "interrupted", "exit_code": EXIT_INTERRUPTED, "step": trainer.step,
-                                      "checkpoint_step": trainer.checkpoint_step}, quiet=True)
+        _write_stopped_summary(trainer, run_dir, "interrupted")
         then = (f"continue with: dpfrl train --resume {run_dir}" if trainer.checkpoint_step is not None
                 else "no checkpoint was written; start again with --overwrite")
         print(f"interrupted at step {trainer.step} before training started; {then}")
         return EXIT_INTERRUPTED
     except OSError as exc:
         if is_storage_error(exc):
-            _write_summary(summary_path, {"status": "storage_error", "exit_code": EXIT_STORAGE, "step": trainer.step,
-                                          "checkpoint_step": trainer.checkpoint_step, "error": str(exc)}, quiet=True)
+            _write_stopped_summary(trainer, run_dir, "storage_error", error=str(exc))
         raise
     except Exception as exc:
-        _write_summary(summary_path, {"status": "failed", "exit_code": 1, "step": trainer.step,
-                                      "checkpoint_step": trainer.checkpoint_step,
-                                      "error": f"{type(exc).__name__}: {exc}"}, quiet=True)
+        _write_stopped_summary(trainer, run_dir, "failed", error=f"{type(exc).__name__}: {exc}")
         raise RuntimeError(f"training failed at step {trainer.step} ({type(exc).__name__}: {exc})") from exc
     summary["exit_code"] = EXIT_CODES[summary["status"]]
     summary["checkpoint_step"] = trainer.checkpoint_step
     _write_summary(summary_path, summary)  # written before anything that may fail
     summary.update(_finish(config, run_dir, summary, preset))
     _write_summary(summary_path, summary)
+    _say_how_it_ended(summary, run_dir)
+    return summary["exit_code"]
+
+
+def _stopped_on_non_finite(trainer, run_dir: Path, exc: NonFiniteError) -> int:
+    """summary.json and the line on stderr of a run stopped on a non-finite value; its exit code."""
+    kept = (f"the last checkpoint, with finite parameters, is {run_dir / 'checkpoints' / 'last.pt'} at step "
+            f"{trainer.checkpoint_step}" if trainer.checkpoint_step is not None
+            else "no checkpoint was written (nothing to resume; rerun with --overwrite)")
+    _write_stopped_summary(trainer, run_dir, "non_finite", error=str(exc))
+    print(f"dpfrl train: stopped at step {trainer.step} on a non-finite value: {exc}; {kept}", file=sys.stderr)
+    return EXIT_NON_FINITE
+
+
+def _write_stopped_summary(trainer, run_dir: Path, status: str, **extra: Any) -> None:
+    """summary.json of a run that stopped before training returned: ``status``, its exit code, the steps trained and
+    checkpointed, and ``extra`` (the error); on a path already failing, a storage error is not raised again."""
+    _write_summary(run_dir / "summary.json", {"status": status, "exit_code": EXIT_CODES[status], "step": trainer.step,
+                                              "checkpoint_step": trainer.checkpoint_step, **extra}, quiet=True)
+
+
+def _say_how_it_ended(summary: dict[str, Any], run_dir: Path) -> None:
+    """The last line of a run that trained: finished, interrupted, or interrupted in its final evaluation."""
     if summary.get("interrupted_in") == FINAL_EVALUATION:
         print(f"interrupted in the final evaluation after {summary['step']} steps; the trained checkpoint is kept; "
               f"evaluate it with: dpfrl train --resume {run_dir}")
@@ -195,7 +222,6 @@ def _train_and_finish(trainer, config: TrainConfig, run_dir: Path, preset: str |
         print(f"interrupted at step {summary['step']}; checkpoint written; continue with: dpfrl train --resume {run_dir}")
     else:
         print(f"finished {summary['step']} steps in {summary['wall_time_s']:.0f} s; run directory {run_dir}")
-    return summary["exit_code"]
 
 
 def _write_summary(path: Path, summary: dict[str, Any], quiet: bool = False) -> None:
