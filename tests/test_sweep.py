@@ -307,7 +307,7 @@ def test_report_legend_stays_off_the_curves_when_long():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dpfrl.experiments.report import _legend
+    from dpfrl.experiments.report.figures import _legend
 
     for labels, inside in ((["dpfrl (n=3)", "gru (n=3)"], True), ([f"run {i}" for i in range(4)], False),
                            (["dpfrl [" + "model.critic_core=\"gru\", " * 3 + "]"], False)):
