@@ -748,9 +748,9 @@ def test_interrupt_in_the_final_evaluation_is_recorded_and_resume_evaluates(tmp_
 
 
 def test_interrupted_sweep_coordinator_exits_3(tmp_path, monkeypatch, capsys):
-    import dpfrl.experiments.sweep as sweep
+    import dpfrl.experiments.sweep.executors as executors
 
-    monkeypatch.setattr(sweep, "run_trial", _interrupt)
+    monkeypatch.setattr(executors, "run_trial", _interrupt)
     assert run_cli("sweep", "--preset", "mountain-hike-l0", "--total-steps", 40, "--out", tmp_path / "out",
                    "--local-sequential") == 3
     assert "dpfrl sweep: interrupted; run the same command again to resume" in one_line(capsys)
@@ -772,9 +772,9 @@ def test_a_ray_trial_that_reported_nothing_is_interrupted_not_finished():
 
 @pytest.mark.parametrize("local", [True, False], ids=["local-sequential", "ray"])
 def test_sweep_into_a_trial_directory_holding_a_users_file_is_one_line(tmp_path, monkeypatch, capsys, local):
-    import dpfrl.experiments.sweep as sweep
+    import dpfrl.experiments.sweep.command as command
 
-    monkeypatch.setattr(sweep, "_import_ray", lambda: None)  # the refusal comes before Ray starts
+    monkeypatch.setattr(command, "import_ray", lambda: None)  # the refusal comes before Ray starts
     trial = tmp_path / "out" / "mountain-hike-l0" / "dpfrl" / "s0"
     trial.mkdir(parents=True)
     (trial / "thesis.tex").write_text("years of work\n")
