@@ -146,6 +146,7 @@ METRICS_BACKUP = "metrics.jsonl.bak"
 
 
 def _repair_metrics(run_dir: Path, text: str | None, lines: int) -> None:
+    """Cut metrics.jsonl (``text``) back to its first ``lines`` lines, the old file kept beside it."""
     if text is None:  # no file: the resumed run starts a new one
         print("metrics.jsonl: missing; the resumed run writes a new one", file=sys.stderr)
         return

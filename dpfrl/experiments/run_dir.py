@@ -82,6 +82,7 @@ def _refuse_special(run_dir: Path) -> None:
 
 
 def _refuse_link(run_dir: Path) -> None:
+    """A run directory that is a symbolic link is refused: name the directory itself."""
     if run_dir.is_symlink():
         raise RunDirError(f"run directory {run_dir} is a symbolic link; name the directory itself")
 

@@ -15,6 +15,7 @@ __all__ = ["add_parser", "cmd_report", "collect", "write_report"]
 
 
 def _outputs(groups: list[Group], out: Path) -> list[Path]:
+    """The files a report of ``groups`` writes into ``out``."""
     paths = [out / "results.md", out / "results.csv", out / "runs.csv"]
     for task in dict.fromkeys(g.task for g in groups):
         paths += [out / "curves" / f"{task_slug(task)}.png", out / "curves" / f"{task_slug(task)}.svg"]
@@ -59,6 +60,7 @@ def write_report(paths: list[Path], out: Path, overwrite: bool = False) -> list[
 
 
 def add_parser(subparsers):
+    """The ``dpfrl report`` sub-command and its flags."""
     r = subparsers.add_parser(
         "report", help="tables (Markdown, CSV) and figures over runs or a sweep directory",
         description="Find run directories (config.json + metrics.jsonl) under the given paths, group them by task "
@@ -72,6 +74,7 @@ def add_parser(subparsers):
 
 
 def cmd_report(args) -> int:
+    """Write the report and list the files written."""
     written = write_report(args.paths, args.out, args.overwrite)
     print(f"report: {len(written)} files in {args.out}: {', '.join(str(p.relative_to(args.out)) for p in written)}")
     return 0

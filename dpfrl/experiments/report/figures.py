@@ -23,6 +23,7 @@ BELIEF_METRICS = ("ess", "ess_before_resampling", "particle_spread", "transition
 
 
 def task_slug(text: str) -> str:
+    """``text`` as a file name: runs of other characters than letters, digits, ``.``, ``_`` and ``-`` as ``_``."""
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "task"
 
 
@@ -42,6 +43,7 @@ def mean_curve(runs: list[Run], points: int = 200,
 
 
 def _save(fig, base: Path) -> list[Path]:
+    """``fig`` as ``base``.png and ``base``.svg; the two paths."""
     paths = [base.with_suffix(".png"), base.with_suffix(".svg")]
     fig.tight_layout()
     for path in paths:
@@ -63,6 +65,8 @@ def _legend(fig, ax, fontsize: int) -> None:
 
 
 def plot_curves(groups: list[Group], out: Path) -> list[Path]:
+    """One learning-curve figure per task (``curves/<task>``): each group's mean episode return ± standard error,
+    the paper's numbers and the task's reference returns as lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -102,6 +106,7 @@ def plot_curves(groups: list[Group], out: Path) -> list[Path]:
 
 
 def logged_belief_metrics(groups: list[Group]) -> list[str]:
+    """The :data:`BELIEF_METRICS` that the groups' runs logged, in that order."""
     logged = {k for g in groups for r in g.runs for row in r.metrics for k in row}
     return [m for m in BELIEF_METRICS if m in logged]
 

@@ -28,6 +28,8 @@ def _stats(values: list[float]) -> tuple[float, float, int]:
 
 @dataclass
 class Group:
+    """The runs (seeds) of one task and model config: a row of the report, labelled by what tells it apart."""
+
     task: str
     label: str
     model: str
@@ -36,6 +38,7 @@ class Group:
 
     @property
     def env(self) -> dict[str, Any]:
+        """The env config the group's runs share."""
         return self.runs[0].config["env"]
 
     def stats(self, what: str) -> tuple[float, float, int]:
@@ -44,10 +47,12 @@ class Group:
 
     @property
     def has_validation(self) -> bool:
+        """Whether any of the runs logged a validation score."""
         return any(r.metrics[-1].get("validation_score") is not None for r in self.runs)
 
 
 def _check_task(runs: list[Run]) -> None:
+    """Refuse runs of one task name whose env configs differ (one line naming the first key that does)."""
     first = runs[0]
     env0 = flat_keys(first.config["env"])
     for run in runs[1:]:

@@ -60,6 +60,7 @@ def model_name(model: dict[str, Any]) -> str:
 
 
 def flat_keys(data: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested mapping as one mapping of dotted keys (``{"a": {"b": 1}}``: ``{"a.b": 1}``)."""
     if isinstance(data, dict):
         out: dict[str, Any] = {}
         for key, value in data.items():
@@ -70,6 +71,9 @@ def flat_keys(data: Any, prefix: str = "") -> dict[str, Any]:
 
 @dataclass
 class Run:
+    """One run directory as a report reads it: its config (as the current schema reads it), metrics lines and
+    summary.json (None when it has none yet)."""
+
     path: Path
     config: dict[str, Any]
     metrics: list[dict[str, Any]]
@@ -163,6 +167,7 @@ def _preset_env_name(preset: str) -> str | None:
 
 
 def load_run(path: Path) -> Run:
+    """The run in ``path``; ReportError (one line) for a config.json or metrics.jsonl it cannot read."""
     from dpfrl.experiments.plotting import read_metrics
 
     try:

@@ -29,16 +29,20 @@ MMER_CAPTION = ("MMER (POPGym, Morad et al. 2023): per run, the largest logged `
 
 
 def format_number(x: float) -> str:
+    """``x`` for a table: ``n/a`` when not finite, from 1,000 on without decimals (with separators), else two
+    decimals."""
     if not math.isfinite(x):
         return "n/a"
     return f"{x:,.0f}" if abs(x) >= 1000 else f"{x:.2f}"
 
 
 def _cell(mean: float, se: float, n: int) -> str:
+    """A table cell: ``mean ± se (n)``, or ``n/a`` without values."""
     return "n/a" if n == 0 else f"{format_number(mean)} ± {format_number(se)} ({n})"
 
 
 def _family(group: Group) -> str:
+    """The task family whose table the group is in (Flickering Atari, Mountain Hike, POPGym, else the env name)."""
     env = group.env
     if env.get("name") == "flickering-atari":
         return "Natural Flickering Atari" if env.get("options", {}).get("natural") else "Flickering Atari"
@@ -50,6 +54,7 @@ def _family(group: Group) -> str:
 
 
 def _steps(groups: list[Group]) -> str:
+    """The agent steps of the groups' runs: one number, or the range."""
     steps = sorted({r.step for g in groups for r in g.runs})
     return f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}-{steps[-1]:,}"
 
@@ -62,41 +67,56 @@ def markdown(groups: list[Group]) -> str:
     for g in groups:
         families.setdefault(_family(g), []).append(g)
     for family, fgroups in families.items():
-        labels = list(dict.fromkeys(g.label for g in fgroups))
-        tasks = list(dict.fromkeys(g.task for g in fgroups))
-        with_paper = {g.label for g in fgroups if g.paper is not None}
-        validation = any(g.has_validation for g in fgroups)
-        tables = [("final score", "score"), ("last-10% episode return", "last10")]
-        if validation:
-            tables.append(("validation final score (held-out backgrounds)", "validation_score"))
-        if any(r.is_popgym for g in fgroups for r in g.runs):
-            tables.append(("MMER (max over training of the mean episodic return)", "mmer"))
-        if any(g.stats("eval")[2] for g in fgroups):
-            tables.append(("final evaluation return (summary.json)", "eval"))
-        if any(g.stats("wall")[2] for g in fgroups):
-            tables.append(("training wall-clock in seconds (summary.json)", "wall"))
-        for title, what in tables:
+        for title, what in _family_tables(fgroups):
             lines += [f"## {family}: {title}", ""]
             if what == "mmer":
                 lines += [MMER_CAPTION, ""]
-            header = ["task", "steps"]
-            for label in labels:
-                header.append(label)
-                if what == "score" and label in with_paper:
-                    header.append(f"{label} (paper)")
-            lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-            for task in tasks:
-                row_groups = [g for g in fgroups if g.task == task]
-                row = [task, _steps(row_groups)]
-                for label in labels:
-                    found = next((g for g in row_groups if g.label == label), None)
-                    row.append("" if found is None else _cell(*found.stats(what)))
-                    if what == "score" and label in with_paper:
-                        row.append("" if found is None or found.paper is None
-                                   else f"{format_number(found.paper[0])} ± {format_number(found.paper[1])}")
-                lines.append("| " + " | ".join(row) + " |")
+            lines += _table(fgroups, what)
             lines.append("")
     return "\n".join(lines)
+
+
+def _family_tables(groups: list[Group]) -> list[tuple[str, str]]:
+    """``(title, figure)`` of each table of a task family: the final score, the last-10% return, and the
+    validation score, MMER, final evaluation and wall-clock where its runs have them."""
+    tables = [("final score", "score"), ("last-10% episode return", "last10")]
+    if any(g.has_validation for g in groups):
+        tables.append(("validation final score (held-out backgrounds)", "validation_score"))
+    if any(r.is_popgym for g in groups for r in g.runs):
+        tables.append(("MMER (max over training of the mean episodic return)", "mmer"))
+    if any(g.stats("eval")[2] for g in groups):
+        tables.append(("final evaluation return (summary.json)", "eval"))
+    if any(g.stats("wall")[2] for g in groups):
+        tables.append(("training wall-clock in seconds (summary.json)", "wall"))
+    return tables
+
+
+def _table(groups: list[Group], what: str) -> list[str]:
+    """The Markdown lines of one table of figure ``what``: a row per task, a column per label (and the paper's
+    number beside the final score where there is one)."""
+    labels = list(dict.fromkeys(g.label for g in groups))
+    with_paper = {g.label for g in groups if g.paper is not None} if what == "score" else set()
+    header = ["task", "steps"]
+    for label in labels:
+        header += [label, f"{label} (paper)"] if label in with_paper else [label]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for task in dict.fromkeys(g.task for g in groups):
+        row_groups = [g for g in groups if g.task == task]
+        row = [task, _steps(row_groups)]
+        for label in labels:
+            found = next((g for g in row_groups if g.label == label), None)
+            row.append("" if found is None else _cell(*found.stats(what)))
+            if label in with_paper:
+                row.append(_paper_cell(found))
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def _paper_cell(group: Group | None) -> str:
+    """The paper's number of a group, ``mean ± pm``; empty where there is none."""
+    if group is None or group.paper is None:
+        return ""
+    return f"{format_number(group.paper[0])} ± {format_number(group.paper[1])}"
 
 
 GROUP_COLUMNS = ["family", "task", "env", "model", "label", "algo", "seeds", "n", "steps_min", "steps_max",
@@ -110,10 +130,12 @@ RUN_FIGURE_COLUMNS = ("score", "last10", "validation_score", "mmer", "eval", "ev
 
 
 def _num(x: float) -> str:
+    """``x`` for a CSV cell: empty when not finite."""
     return "" if not math.isfinite(x) else repr(float(x))
 
 
 def write_csvs(groups: list[Group], out: Path) -> tuple[Path, Path]:
+    """results.csv (one row per group) and runs.csv (one row per run) in ``out``; their paths."""
     results, runs = out / "results.csv", out / "runs.csv"
     with open(results, "w", newline="") as handle:
         writer = csv.writer(handle)

@@ -7,16 +7,19 @@ import argparse
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 from dpfrl.errors import EXIT_INTERRUPTED, ConfigError
 from dpfrl.experiments.run_dir import check_run_dir
 from dpfrl.experiments.sweep.executors import import_ray, run_ray, run_sequential
-from dpfrl.experiments.sweep.grid import expand, grid_from_args
+from dpfrl.experiments.sweep.grid import Trial, expand, grid_from_args
 from dpfrl.experiments.sweep.trials import trial_state
 
 __all__ = ["add_parser", "cmd_sweep"]
 
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """The ``dpfrl sweep`` sub-command and its flags."""
     s = subparsers.add_parser(
         "sweep", help="a grid of runs (presets x models x seeds x overrides) as Ray Tune trials",
         description="Run a grid of presets x models x seeds (x --vary values) as Ray Tune trials, one run directory "
@@ -52,14 +55,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def cmd_sweep(args) -> int:
-    for name in ("cpus_per_trial", "gpus_per_trial"):
-        value = getattr(args, name)
-        if not math.isfinite(value) or value < 0 or (name == "cpus_per_trial" and value <= 0):
-            raise ConfigError(f"--{name.replace('_', '-')}: expected a number > 0 (>= 0 for GPUs), got {value}")
-    if args.max_concurrent < 0:
-        raise ConfigError(f"--max-concurrent: expected >= 0, got {args.max_concurrent}")
-    if args.local_sequential and (args.address or args.gpus_per_trial):
-        raise ConfigError("--local-sequential runs without Ray: drop --address/--gpus-per-trial (use --device)")
+    """Plan the sweep's trials, say what happens to each, and run the pending ones; 0, 3 when a trial was
+    interrupted, 1 when one failed."""
+    _check_flags(args)
     if not (args.local_sequential or args.dry_run):
         import_ray()  # say how to install it before resolving anything
     device = args.device or ("cuda" if args.gpus_per_trial > 0 else None)
@@ -68,17 +66,39 @@ def cmd_sweep(args) -> int:
     for trial in trials:  # a trial directory holding someone else's files fails here, in Ray mode too
         if states[trial.name] == "new":
             check_run_dir(trial.run_dir, overwrite=True)
-    for trial in trials:
-        dropped = f" (not applied, unused by {trial.model}: {', '.join(trial.dropped)})" if trial.dropped else ""
-        print(f"{states[trial.name]:>8}  {trial.name}  {trial.config.total_steps} steps{dropped}")
+    _print_plan(trials, states, args.out)
     pending = [t for t in trials if states[t.name] != "finished"]
-    counts = {s: list(states.values()).count(s) for s in ("finished", "resume", "new")}
-    print(f"sweep {args.out}: {len(trials)} trials: {counts['finished']} finished (skipped), {counts['resume']} to resume, "
-          f"{counts['new']} new")
     if args.dry_run or not pending:
         return 0
     args.out.mkdir(parents=True, exist_ok=True)
     results = run_sequential(pending) if args.local_sequential else run_ray(pending, args.out, args)
+    return _print_results(results, args.out)
+
+
+def _check_flags(args) -> None:
+    """Refuse resources out of range and Ray options with --local-sequential (one line each)."""
+    for name in ("cpus_per_trial", "gpus_per_trial"):
+        value = getattr(args, name)
+        if not math.isfinite(value) or value < 0 or (name == "cpus_per_trial" and value <= 0):
+            raise ConfigError(f"--{name.replace('_', '-')}: expected a number > 0 (>= 0 for GPUs), got {value}")
+    if args.max_concurrent < 0:
+        raise ConfigError(f"--max-concurrent: expected >= 0, got {args.max_concurrent}")
+    if args.local_sequential and (args.address or args.gpus_per_trial):
+        raise ConfigError("--local-sequential runs without Ray: drop --address/--gpus-per-trial (use --device)")
+
+
+def _print_plan(trials: list[Trial], states: dict[str, str], out: Path) -> None:
+    """One line per trial (its state, name, budget and the overrides it leaves out), then the counts."""
+    for trial in trials:
+        dropped = f" (not applied, unused by {trial.model}: {', '.join(trial.dropped)})" if trial.dropped else ""
+        print(f"{states[trial.name]:>8}  {trial.name}  {trial.config.total_steps} steps{dropped}")
+    counts = {s: list(states.values()).count(s) for s in ("finished", "resume", "new")}
+    print(f"sweep {out}: {len(trials)} trials: {counts['finished']} finished (skipped), {counts['resume']} to resume, "
+          f"{counts['new']} new")
+
+
+def _print_results(results: list[dict[str, Any]], out: Path) -> int:
+    """One line per trial run (failures on stderr) and how to report the sweep; the sweep's exit code."""
     failed = 0
     for r in results:
         if r.get("status") == "failed":
@@ -93,5 +113,5 @@ def cmd_sweep(args) -> int:
     interrupted = any(r.get("status") == "interrupted" for r in results)
     if interrupted:
         print("interrupted; run the same command again to resume")
-    print(f"report: dpfrl report {args.out} --out {args.out / 'report'}")
+    print(f"report: dpfrl report {out} --out {out / 'report'}")
     return 1 if failed else EXIT_INTERRUPTED if interrupted else 0

@@ -39,6 +39,8 @@ class Grid:
 
 @dataclasses.dataclass(frozen=True)
 class Trial:
+    """One grid point: its run directory and its resolved config."""
+
     preset: str
     model: str
     seed: int
@@ -50,6 +52,7 @@ class Trial:
 
     @property
     def name(self) -> str:
+        """``<preset>/<model>/s<seed>[/<vary-tag>]``, as the run directory below the sweep's."""
         return "/".join(p for p in (self.preset, self.model, f"s{self.seed}", self.tag) if p)
 
     def params(self, cpus: float) -> dict[str, Any]:
@@ -59,6 +62,7 @@ class Trial:
 
 
 def _as_list(path: str, key: str, value: Any, kind: type) -> list[Any]:
+    """A grid key's non-empty list of ``kind`` (a comma-separated string, or one value, as a list of it)."""
     if isinstance(value, str) and kind is str:
         value = [v for v in value.split(",") if v]
     elif is_int(value, kind):
@@ -69,6 +73,7 @@ def _as_list(path: str, key: str, value: Any, kind: type) -> list[Any]:
 
 
 def _flatten(mapping: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """``(dotted key, value)`` pairs of a nested mapping (an empty mapping is a value)."""
     out = []
     for key, value in mapping.items():
         if isinstance(value, dict) and value:
@@ -79,6 +84,7 @@ def _flatten(mapping: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]
 
 
 def _overrides(path: str, value: Any) -> list[str]:
+    """A grid file's ``overrides`` (a mapping, or KEY=VALUE strings) as KEY=VALUE strings."""
     if isinstance(value, dict):
         return [f"{k}={json.dumps(v)}" for k, v in _flatten(value)]
     if isinstance(value, list) and all(isinstance(v, str) and "=" in v for v in value):
@@ -87,6 +93,7 @@ def _overrides(path: str, value: Any) -> list[str]:
 
 
 def _vary(path: str, value: Any) -> list[tuple[str, tuple[Any, ...]]]:
+    """A grid file's ``vary`` mapping as ``(dotted key, values)`` axes."""
     if not isinstance(value, dict):
         raise ConfigError(f"{path}: vary: expected a mapping of KEY: [values], got {value!r}")
     out = []
@@ -102,42 +109,61 @@ def load_grid_file(path: Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"--grid {path}: no such file")
-    text = path.read_text()
-    suffix = path.suffix.lower()
-    try:
-        if suffix == ".toml":
-            try:
-                import tomllib
-            except ImportError:  # Python 3.10
-                try:
-                    import tomli as tomllib  # type: ignore[no-redef]
-                except ImportError:
-                    raise ConfigError(f"--grid {path}: TOML needs Python 3.11+ or `pip install tomli`; "
-                                      f"or write the grid as JSON") from None
-            data = tomllib.loads(text)
-        elif suffix in (".yaml", ".yml"):
-            try:
-                import yaml
-            except ImportError:
-                raise ConfigError(f"--grid {path}: YAML needs PyYAML: pip install pyyaml (or 'dpfrl[ray]'), "
-                                  f"or write the grid as TOML or JSON") from None
-            data = yaml.safe_load(text)
-        elif suffix == ".json":
-            data = json.loads(text)
-        else:
-            raise ConfigError(f"--grid {path}: expected a .yaml, .yml, .toml or .json file")
-    except ConfigError:
-        raise
-    except Exception as exc:  # parser errors of any of the three formats
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"--grid {path}: not valid {suffix[1:].upper()}: {first}") from None
+    data = _parse_grid_file(path)
     if not isinstance(data, dict):
         raise ConfigError(f"--grid {path}: expected a mapping of {', '.join(GRID_KEYS)}")
     unknown = sorted(set(data) - set(GRID_KEYS))
     if unknown:
         raise ConfigError(f"--grid {path}: unknown key {unknown[0]!r}; known keys: {', '.join(GRID_KEYS)}")
+    return _grid_keys(str(path), data)
+
+
+def _parse_grid_file(path: Path) -> Any:
+    """The data in a grid file, parsed as its suffix says (.yaml/.yml, .toml or .json); one-line ConfigError
+    when its format is unknown, its parser is missing or its text does not parse."""
+    text = path.read_text()
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".toml":
+            return _tomllib(path).loads(text)
+        if suffix in (".yaml", ".yml"):
+            return _yaml(path).safe_load(text)
+        if suffix == ".json":
+            return json.loads(text)
+        raise ConfigError(f"--grid {path}: expected a .yaml, .yml, .toml or .json file")
+    except ConfigError:
+        raise
+    except Exception as exc:  # parser errors of any of the three formats
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"--grid {path}: not valid {suffix[1:].upper()}: {first}") from None
+
+
+def _tomllib(path: Path):
+    """Python's TOML parser (``tomli`` on Python 3.10); one-line ConfigError saying what to install without one."""
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        try:
+            import tomli as tomllib  # type: ignore[no-redef]
+        except ImportError:
+            raise ConfigError(f"--grid {path}: TOML needs Python 3.11+ or `pip install tomli`; "
+                              f"or write the grid as JSON") from None
+    return tomllib
+
+
+def _yaml(path: Path):
+    """The PyYAML module; one-line ConfigError saying how to install it when it is missing."""
+    try:
+        import yaml
+    except ImportError:
+        raise ConfigError(f"--grid {path}: YAML needs PyYAML: pip install pyyaml (or 'dpfrl[ray]'), "
+                          f"or write the grid as TOML or JSON") from None
+    return yaml
+
+
+def _grid_keys(p: str, data: dict[str, Any]) -> dict[str, Any]:
+    """The grid file ``p``'s keys, each checked and in the form :func:`grid_from_args` takes."""
     out: dict[str, Any] = {}
-    p = str(path)
     if "presets" in data:
         out["presets"] = _as_list(p, "presets", data["presets"], str)
     if "models" in data:
@@ -164,6 +190,7 @@ def load_grid_file(path: Path) -> dict[str, Any]:
 
 
 def _parse_vary_flag(item: str) -> tuple[str, tuple[Any, ...]]:
+    """``--vary KEY=[v1,v2,...]`` as ``(key, values)``."""
     key, sep, raw = item.partition("=")
     try:
         values = json.loads(raw) if sep else None
@@ -209,6 +236,7 @@ def grid_from_args(args) -> Grid:
 
 
 def _tag(assignment: tuple[tuple[str, Any], ...]) -> str:
+    """The sub-directory name of one combination of varied values (empty without any)."""
     parts = []
     for key, value in assignment:
         text = value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
