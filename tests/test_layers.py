@@ -13,6 +13,9 @@ LAYERS = ("errors", "checks", "perf", "envs", "networks", "belief", "models", "t
 """Lowest first: the top-level modules ``errors.py`` and ``checks.py`` (the shared value checks), then the
 sub-packages."""
 TOP_LEVEL = {"__init__.py", "errors.py", "checks.py"}
+COMPOSITION = ("runspec", "presets", "models")
+"""The experiments modules that compose a run (the run spec, presets, named models); the tools (the CLI, the API,
+run directories and the training run, sweep, report, plots, bench, ...) build on them, never the other way round."""
 
 
 def _layer(module: str) -> int | None:
@@ -54,6 +57,14 @@ def test_every_module_is_in_a_layer() -> None:
     assert top == TOP_LEVEL, f"modules outside the layers: {sorted(top - TOP_LEVEL)}"
     packages = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
     assert packages == {layer for layer in LAYERS if f"{layer}.py" not in TOP_LEVEL}
+
+
+def test_composition_imports_no_experiments_tool() -> None:
+    for name in COMPOSITION:
+        for module in _imports(PACKAGE / "experiments" / f"{name}.py"):
+            parts = module.split(".")
+            if parts[:2] == ["dpfrl", "experiments"] and len(parts) > 2:
+                assert parts[2] in COMPOSITION, f"experiments/{name}.py imports {module}, a tool built on it"
 
 
 def _module_name(path: Path) -> str:
