@@ -60,13 +60,12 @@ from dpfrl.envs.factory import ENV_FAMILIES, canonical_env_name, check_gym_id, e
 from dpfrl.errors import EXIT_NON_FINITE, ConfigError, EnvError, NonFiniteError
 from dpfrl.experiments.lifecycle import run_training
 from dpfrl.experiments.popgym import is_popgym, max_mean_episodic_return
-from dpfrl.experiments.run_dir import default_run_dir, env_label, read_json, saved_preset
+from dpfrl.experiments.run_dir import default_run_dir, env_label, read_json, read_summary, saved_preset
 from dpfrl.experiments.runspec import RunSpec, resolve_config, spec_preset
 from dpfrl.models.actor_critic import ActorCritic, PolicyState
 from dpfrl.training.checkpoint import checkpoint_config, find_checkpoint, load_checkpoint
 from dpfrl.training.config import TrainConfig, stored_config
 from dpfrl.training.evaluation import DEFAULT_EVAL_SEED, evaluate, load_policy
-from dpfrl.training.files import read_text
 from dpfrl.training.trainer import resolve_device
 
 __all__ = ["CALLABLE_NAMESPACE", "Policy", "Run", "is_popgym", "load", "max_mean_episodic_return", "train"]
@@ -301,7 +300,7 @@ def train(env: Any, model: str = "dpfrl", algo: str | None = None, total_steps: 
     config, preset = resolve_config(spec), spec_preset(spec)
     path = Path(run_dir) if run_dir is not None else default_run_dir(env_label(env_name), model, config)
     code = run_training(config, path, None, progress, preset, overwrite=overwrite)
-    summary = json.loads(read_text(path / "summary.json"))
+    summary = read_summary(path)
     if code == EXIT_NON_FINITE:
         raise NonFiniteError(f"{summary.get('error', 'non-finite value')} (run directory {path}; see summary.json)")
     model_, _, _ = load_policy(path, device=config.device)

@@ -36,6 +36,7 @@ from dpfrl.experiments.run_dir import (
     final_evaluation_pending,
     flag_label,
     read_run_config,
+    read_summary,
     resumed_config_text,
 )
 from dpfrl.experiments.runspec import RunSpec, resolve_config, spec_preset, spec_preset_choice
@@ -314,7 +315,7 @@ def cmd_demo(args) -> int:
     code = run_training(config, args.run_dir, None, True, DEMO["preset"], overwrite=args.overwrite)
     if code != 0:
         return code
-    summary = json.loads((args.run_dir / "summary.json").read_text())
+    summary = read_summary(args.run_dir)
     ev = summary.get("eval", {})
     print(f"DPFRL on Mountain Hike (l=0) after {summary['step']} steps: evaluation return "
           f"{ev.get('mean', float('nan')):.1f} over {ev.get('episodes', 0)} episodes "

@@ -19,7 +19,7 @@ from dpfrl.training.files import check_no_links, read_text
 
 __all__ = ["FINAL_EVALUATION", "RUN_FORMAT", "check_resume_dir", "check_run_dir", "config_fields", "default_run_dir",
            "differing_part", "env_label", "final_evaluation_pending", "flag_label", "has_run_files", "is_marked_run",
-           "read_json", "read_run_config", "resumed_config_text", "run_config_text", "saved_preset"]
+           "read_json", "read_run_config", "read_summary", "resumed_config_text", "run_config_text", "saved_preset"]
 
 RUN_FORMAT = "dpfrl-run-v1"
 """The ``"format"`` field of a run directory's config.json: what makes a directory a run (``--overwrite``
@@ -164,6 +164,11 @@ def resumed_config_text(text: str, fields: dict[str, Any], config: TrainConfig) 
     if len(pattern.findall(text)) == 1:
         return pattern.sub(lambda m: m.group(1) + str(config.total_steps), text)
     return json.dumps({**fields, "total_steps": config.total_steps}, indent=2) + "\n"
+
+
+def read_summary(run_dir: Path) -> dict[str, Any]:
+    """The summary.json that a run which just ended in ``run_dir`` wrote (an error when there is none)."""
+    return json.loads(read_text(Path(run_dir) / "summary.json"))
 
 
 def saved_preset(run_dir: Path) -> str | None:
