@@ -44,7 +44,7 @@ def flag_label(preset: str | None, env: str | None) -> str:
 
 def env_label(env_name: str) -> str:
     """The ``<label>`` of a run the Python API names: its ``env.name`` without ``gym:``, each run of characters
-    other than letters, digits, ``_``, ``.`` and ``-`` as one ``-``."""
+    other than letters, digits, ``_``, ``.`` and ``-`` as one ``-`` (none at either end)."""
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", env_name.removeprefix("gym:")).strip("-")
 
 
