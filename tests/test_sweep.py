@@ -233,14 +233,16 @@ def test_paper_grid_files_plan(tmp_path, capsys, name, trials):
 
 
 def fake_run(path, preset, model, seed, scores, **env_options):
-    """A run directory written by hand: the preset's config and one metrics line per score."""
+    """A run directory written by hand: the preset's config.json as a run writes it (with the run marker) and one
+    metrics line per score."""
     from dpfrl.experiments.presets import resolve
+    from dpfrl.experiments.run_dir import run_config_text
 
-    config = resolve(preset, model).to_dict()
+    config = json.loads(run_config_text(resolve(preset, model), preset))
     config["env"]["options"].update(env_options)
     config["seed"] = seed
     path.mkdir(parents=True)
-    (path / "config.json").write_text(json.dumps({"preset": preset, **config}))
+    (path / "config.json").write_text(json.dumps(config))
     rows = [{"step": 1000 * (i + 1), "score": s, "episode_return": s - 1} for i, s in enumerate(scores)]
     (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 

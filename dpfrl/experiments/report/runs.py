@@ -15,7 +15,8 @@ import numpy as np
 
 from dpfrl.errors import ConfigError
 from dpfrl.experiments.popgym import is_popgym, mmer
-from dpfrl.experiments.run_dir import has_run_files, read_json
+from dpfrl.experiments.presets import GENERIC_PRESETS
+from dpfrl.experiments.run_dir import config_fields, has_run_files, read_json
 
 __all__ = ["RUN_FIGURES", "ReportError", "Run", "find_runs", "flat_keys", "load_run", "model_name", "run_figure"]
 
@@ -90,8 +91,8 @@ class Run:
     @property
     def task(self) -> str:
         """The preset, unless the run trained on another env than the preset's own (``--env``) or with the
-        ``generic`` preset (made for any env): then the env name."""
-        if self.preset and self.preset != "generic" and _preset_env_name(self.preset) in (None, self.env_name):
+        ``generic`` presets (made for any env): then the env name."""
+        if self.preset and self.preset not in GENERIC_PRESETS and _preset_env_name(self.preset) in (None, self.env_name):
             return self.preset
         return self.env_name
 
@@ -189,7 +190,7 @@ def _normalise(config: dict[str, Any]) -> dict[str, Any]:
     so runs made before a new option existed group with runs that leave it at its default."""
     from dpfrl.training.config import stored_config
 
-    data = {k: v for k, v in config.items() if k != "preset"}
+    data = config_fields(config)
     try:
         return {"preset": config.get("preset"), **stored_config(data).to_dict()}
     except ValueError:
