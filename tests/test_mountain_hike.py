@@ -222,3 +222,57 @@ def test_rendering():
     traj = render_trajectory(true, true + 0.05)
     assert traj.shape == (256, 256, 3) and traj.dtype == np.uint8
     assert (traj != render_trajectory(true[:1], true[:1])).any(axis=-1).sum() > 100
+
+
+def test_video_frame_draws_each_envs_episode_so_far():
+    """video_frame(i): env i's true path and observations since its episode began (across autoresets), as
+    render_trajectory draws them from positions and observations recorded outside the env."""
+    env = MountainHikeVecEnv(num_envs=3, seed=4, max_steps=4)
+    obs, _ = env.reset()
+    rng = np.random.default_rng(0)
+    true, observed = [env.true_position], [obs[:, :2] / 10.0]
+    for step in range(11):  # two episodes of 4 steps, the reset steps after them, and 1 step into the third
+        if step in (4, 9):  # NEXT_STEP autoreset: this step returns each env's reset observation
+            true, observed = [], []
+        obs, *_ = env.step(rng.uniform(-0.05, 0.05, (3, 2)))
+        true.append(env.true_position)
+        observed.append(np.asarray(obs[:, :2], np.float64) / 10.0)
+        for i in range(3):
+            frame = env.video_frame(i)
+            assert frame.shape == (256, 256, 3) and frame.dtype == np.uint8
+            expected = render_trajectory(np.stack([t[i] for t in true]), np.stack([o[i] for o in observed]))
+            np.testing.assert_array_equal(frame, expected)
+    assert len(true) == 2 and not np.array_equal(env.video_frame(0), env.video_frame(1))
+
+
+def test_saved_env_state_leaves_the_video_paths_out():
+    from dpfrl.envs.state import env_state, load_env_state
+
+    env = MountainHikeVecEnv(num_envs=2, seed=1)
+    env.reset()
+    for _ in range(5):
+        env.step(np.zeros((2, 2)))
+    state = env_state(env)
+    assert state is not None and "_paths" not in state
+    fresh = MountainHikeVecEnv(num_envs=2, seed=1)
+    fresh.reset()
+    load_env_state(fresh, state)
+    np.testing.assert_array_equal(fresh.true_position, env.true_position)
+    assert fresh.video_frame(0).shape == (256, 256, 3)
+
+
+def test_episode_paths_of_envs_whose_episodes_begin_at_different_steps():
+    from dpfrl.envs.mountain_hike import _EpisodePaths
+
+    paths = _EpisodePaths(2)
+    point = [np.full((2, 2), float(t)) for t in range(6)]
+    paths.restart(point[0], 10 * point[0])
+    paths.append(point[1], 10 * point[1], None)
+    paths.append(point[2], 10 * point[2], np.array([True, False]))  # env 0 begins a new episode
+    paths.append(point[3], 10 * point[3], np.array([False, True]))  # then env 1: the first two steps are dropped
+    assert len(paths.steps) == 2
+    paths.append(point[4], 10 * point[4], None)
+    for env, first in ((0, 2), (1, 3)):
+        true, observed = paths.of(env)
+        np.testing.assert_array_equal(true[:, 0], np.arange(first, 5))
+        np.testing.assert_array_equal(observed, true)  # observations are 10x positions

@@ -29,6 +29,7 @@ from gymnasium.vector.utils import batch_space
 
 from dpfrl.checks import check_choice, check_int, check_number, is_int
 from dpfrl.envs.seeding import env_generators
+from dpfrl.envs.state import Unsaved
 
 START_POSITIONS = np.array([[-0.85, -0.85], [0.85, -0.85], [0.85, 0.85]])
 START_STD = 0.1
@@ -247,13 +248,47 @@ def render_trajectory(true_positions, observed_positions=None, size: int = RENDE
     return img
 
 
+class _EpisodePaths(Unsaved):
+    """Every env's true positions and observations since its episode began (what ``video_frame`` draws).
+
+    One entry per step ``(true [N, 2], observed [N, 2])`` since the oldest running episode began; ``start[i]``
+    is the entry of env ``i``'s first step. Entries no episode needs any more are dropped at episode starts.
+    """
+
+    def __init__(self, num_envs: int):
+        self.steps: list[tuple[np.ndarray, np.ndarray]] = []
+        self.start = np.zeros(num_envs, np.int64)
+
+    def restart(self, true: np.ndarray, obs: np.ndarray) -> None:
+        """Every env begins an episode at ``true`` (box units) with observations ``obs``."""
+        self.steps = [(true, obs[:, :2].copy())]
+        self.start[:] = 0
+
+    def append(self, true: np.ndarray, obs: np.ndarray, begun: np.ndarray | None) -> None:
+        """One step; ``begun`` (bool [N] or None for none) marks the envs whose episode begins with it."""
+        if begun is not None:
+            self.start[begun] = len(self.steps)
+            unused = int(self.start.min())
+            if unused:
+                del self.steps[:unused]
+                self.start -= unused
+        self.steps.append((true, obs[:, :2].copy()))
+
+    def of(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Env ``index``'s true and observed positions ``[T, 2]`` (box units, float64) over its episode so far."""
+        steps = self.steps[self.start[index]:]
+        true = np.stack([t[index] for t, _ in steps])
+        observed = np.stack([np.asarray(o[index], np.float64) / OBS_SCALE for _, o in steps])
+        return true, observed
+
+
 # ----------------------------------------------------------------------------- environments
 class MountainHikeVecEnv(VectorEnv):
     """Natively vectorised Mountain Hike with NEXT_STEP autoreset.
 
     ``step`` info: ``episode_return`` (float64 [N]), ``episode_done`` (bool [N]) and ``episode_length``
     (int64 [N]), non-zero only where an episode ended at this step. ``render()`` always returns an
-    RGB image of env 0 (whatever ``render_mode``).
+    RGB image of env 0 (whatever ``render_mode``); ``video_frame(i)`` draws env ``i``'s episode so far.
 
     ``noise_vector``: ``"independent"`` (default, each env its own U(-10, 10) noise vector) or ``"shared"``
     (one vector per step for all envs, env 0's; the authors' code's workers in effect do this).
@@ -293,6 +328,7 @@ class MountainHikeVecEnv(VectorEnv):
         self._length = np.zeros(self.num_envs, np.int64)
         self._return = np.zeros(self.num_envs)
         self._last_obs: np.ndarray | None = None
+        self._paths = _EpisodePaths(self.num_envs)
 
     def reset(self, *, seed=None, options=None):
         """Reset all envs; an int ``seed`` (or one seed per env) reseeds the per-env generators."""
@@ -303,6 +339,7 @@ class MountainHikeVecEnv(VectorEnv):
         self._length[:] = 0
         self._return[:] = 0.0
         self._last_obs = obs
+        self._paths.restart(self._core.pos, obs)
         return obs, {}
 
     def step(self, actions):
@@ -319,6 +356,7 @@ class MountainHikeVecEnv(VectorEnv):
         terminated = np.zeros(self.num_envs, bool)  # Mountain Hike never terminates
         self._needs_reset = truncated.copy() if truncated.any() else None
         self._last_obs = obs
+        self._paths.append(self._core.pos, obs, reset_mask)
         return obs, reward, terminated, truncated, self._episode_info(truncated)
 
     def _episode_info(self, done: np.ndarray) -> dict[str, np.ndarray]:
@@ -335,6 +373,12 @@ class MountainHikeVecEnv(VectorEnv):
     def true_position(self) -> np.ndarray:
         """True positions ``[N, 2]`` (float64, box units)."""
         return self._core.pos.copy()
+
+    def video_frame(self, index: int = 0) -> np.ndarray:
+        """Env ``index``'s episode so far as RGB uint8 ``[256, 256, 3]`` (:func:`render_trajectory`): its true path
+        ending at the current position, and its observations, over the reward map. Saved env states
+        (:mod:`dpfrl.envs.state`) leave the paths out: a restored env draws whole paths from each env's next episode."""
+        return render_trajectory(*self._paths.of(index))
 
     def render(self) -> np.ndarray:  # type: ignore[override]  # one frame of env 0
         """RGB uint8 image of env 0: reward map, true position and latest observed position."""

@@ -4,7 +4,8 @@ The snapshot holds only tensors, numbers, strings, lists and dicts, so it fits i
 with ``torch.load(weights_only=True)``. It walks the env's attributes: numpy arrays, numpy Generators
 (their bit-generator state) and helper objects defined in ``dpfrl.envs``. Envs holding anything else (for
 example ale-py's C++ emulators) are not snapshot-able: :func:`env_state` returns None and a resumed run
-restarts their episodes.
+restarts their episodes. Attributes that are :class:`Unsaved` (records no future step depends on, such as the
+paths a video draws) are left out.
 """
 
 from __future__ import annotations
@@ -15,9 +16,15 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["env_state", "load_env_state"]
+__all__ = ["Unsaved", "env_state", "load_env_state"]
 
-_SKIP = (gym.Space,)
+
+class Unsaved:
+    """Base of an env's helper objects that snapshots leave out: records of the past that no future step reads
+    (e.g. the paths a video draws); a restored env keeps its own."""
+
+
+_SKIP = (gym.Space, Unsaved)
 
 
 class _Unsupported(Exception):
