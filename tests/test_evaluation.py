@@ -12,11 +12,13 @@ import torch
 
 from dpfrl.belief.particle_filter import BeliefConfig
 from dpfrl.envs.factory import make_vec_env
+from dpfrl.envs.video import image_frame
 from dpfrl.errors import CheckpointError
 from dpfrl.experiments.plotting import plot_learning_curve, read_metrics
 from dpfrl.models.actor_critic import ModelConfig
+from dpfrl.training.acting import EnvLoop
 from dpfrl.training.config import AlgoConfig, EnvConfig, TrainConfig
-from dpfrl.training.evaluation import evaluate, image_frame, load_policy
+from dpfrl.training.evaluation import EvaluationLoop, evaluate, load_policy
 from dpfrl.training.trainer import Trainer, build_model
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -71,6 +73,36 @@ def test_evaluate_is_reproducible_and_seed_dependent(policy):
     assert c["returns"] != a["returns"]
     d = evaluate(model, config, episodes=4, deterministic=True, seed=7)
     assert d["returns"] != a["returns"]
+
+
+def test_evaluate_scores_the_first_episodes_the_acting_loop_finishes(policy):
+    """The returns are the first episodes an EnvLoop with the same seeds ends, read straight from the env's info."""
+    model, config, _ = policy
+    result = evaluate(model, config, episodes=5, seed=21, deterministic=False, num_envs=3)
+    env = make_vec_env(config.env.name, config.env.options, 3, 21)
+    loop = EnvLoop(model, env, torch.Generator().manual_seed(21), torch.device("cpu"), deterministic=False)
+    loop.reset(21)
+    returns: list[float] = []
+    while len(returns) < 5:
+        info = loop.step().info
+        returns += [float(r) for r, done in zip(info["episode_return"], info["episode_done"], strict=True) if done]
+    env.close()
+    assert result["returns"] == returns[:5]
+
+
+def test_visualize_plays_evaluations_first_episode(policy):
+    """dpfrl visualize's episode is evaluate's first one (one env, the same seed), frame for frame."""
+    from dpfrl.experiments.visualize import record_episode
+
+    model, config, _ = policy
+    episode = record_episode(model, config, seed=12345, max_steps=200)
+    assert evaluate(model, config, episodes=1, num_envs=1)["returns"] == [episode.episode_return]
+    with EvaluationLoop(model, config, 1, 12345, torch.device("cpu"), frames=True) as run:
+        while not run.recorder.finished:
+            run.step()
+    assert len(episode.frames) == len(episode.ess) == 75 and len(run.recorder.frames) == 76  # + the reset frame
+    for mine, theirs in zip(episode.frames, run.recorder.frames, strict=False):
+        np.testing.assert_array_equal(mine, theirs)
 
 
 def test_video_gif_and_mp4(policy, tmp_path):

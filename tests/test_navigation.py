@@ -315,14 +315,14 @@ def test_navigation_preset():
 
 
 def test_training_smoke_run_and_eval_report_spl(tmp_path, capsys):
-    from dpfrl.training.evaluation import _env_options, evaluate, load_policy
+    from dpfrl.training.evaluation import eval_env_options, evaluate, load_policy
 
     run_dir = tmp_path / "run"
     assert cli_main(["train", "--preset", "navigation", "--total-steps", "120", "--run-dir", str(run_dir), *TINY]) == 0
     lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert lines[-1]["step"] == 120 and "validation_return" in lines[-1]
     model, config, _ = load_policy(run_dir)
-    assert _env_options(config, False)["split"] == "validation"
+    assert eval_env_options(config, False)["split"] == "validation"
     result = evaluate(model, config, episodes=2, num_envs=2)
     assert result["episodes"] == 2 and set(result["episode_metrics"]) == {"success", "spl", "distance_to_goal"}
     assert 0 <= result["spl"] <= result["success"] <= 1

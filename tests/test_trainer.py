@@ -190,6 +190,20 @@ def test_episode_stats_keep_extra_episode_metrics_and_round_trip():
     assert copy.mean_extras() == stats.mean_extras() and copy.score() == stats.score()
 
 
+def test_finished_episodes_reads_the_ended_episodes_in_env_order():
+    from dpfrl.training.episode_stats import finished_episodes
+
+    ended = finished_episodes({"episode_done": np.array([False, True, True]), "episode_return": np.array([9.0, 2.0, -1.0]),
+                               "episode_length": np.array([0, 4, 6]), "episode_spl": np.array([9.0, 0.5, 0.25])})
+    assert len(ended) == 2 and ended.envs.tolist() == [1, 2] and ended.returns.tolist() == [2.0, -1.0]
+    assert ended.returns.dtype == np.float64 and list(ended.metrics) == ["spl"]
+    assert ended.metrics["spl"].tolist() == [0.5, 0.25]
+    assert ended.return_of(2) == -1.0 and ended.return_of(0) is None
+    for info in ({}, {"episode_done": np.zeros(3, bool), "episode_return": np.ones(3), "episode_spl": np.ones(3)}):
+        none = finished_episodes(info)
+        assert len(none) == 0 and none.returns.size == 0 and none.metrics == {} and none.return_of(0) is None
+
+
 @pytest.mark.parametrize("kind", ["dpfrl", "gru", "dvrl"])
 def test_pipelined_collection_equals_plain_collection(kind, tmp_path):
     """env_groups=2 overlaps one group's emulators with the other group's policy step. Without flicker the

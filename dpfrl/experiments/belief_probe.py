@@ -46,6 +46,7 @@ def collect(model, config, episodes: int, seed: int, deterministic: bool = True,
     from dpfrl.envs.factory import make_vec_env
     from dpfrl.experiments.visualize import find_belief
     from dpfrl.training.acting import EnvLoop
+    from dpfrl.training.episode_stats import finished_episodes
     from dpfrl.training.trainer import resolve_device
 
     dev = resolve_device(device)
@@ -78,7 +79,7 @@ def collect(model, config, episodes: int, seed: int, deterministic: bool = True,
                     out["exact"].append(belief_now[keep])
                 ess = (step.out.diagnostics or {}).get("ess_before_resampling")
                 out["ess_before"].append((ess if ess is not None else step.out.ess)[keep].double().cpu().numpy())
-            done_episodes += int(np.asarray(step.info["episode_done"], bool).sum())
+            done_episodes += len(finished_episodes(step.info))
     finally:
         env.close()
     result: dict[str, Any] = {k: np.concatenate(v) for k, v in out.items() if v}

@@ -8,7 +8,7 @@ every step the particles ``h^i`` and weights ``w^i`` after the belief update are
   all the episode's particles (one basis for every panel, numpy SVD), coloured and sized by weight, one
   panel per step (as the paper's appendix figure);
 * ``ess.png``: the effective sample size 1 / sum_i w_i^2 over the episode;
-* ``belief.mp4`` (or ``.gif``): the episode's frames (:mod:`dpfrl.training.evaluation`'s frame helpers) with the
+* ``belief.mp4`` (or ``.gif``): the episode's frames (as evaluation's videos, :mod:`dpfrl.envs.video`) with the
   particle cloud beside them;
 * ``belief_states.png`` (envs that report ``true_state``, e.g. two-doors): the true state over the episode, on
   the env's exact belief where it has one (``exact_belief``), above the particle weights of every step;
@@ -67,45 +67,30 @@ class BeliefEpisode:
 def record_episode(model, config, seed: int, max_steps: int, deterministic: bool = True,
                    device: str = "cpu") -> BeliefEpisode:
     """Run env 0 of a fresh 1-env evaluation env until its first scoring episode ends (or ``max_steps``)."""
-    import torch
-
-    from dpfrl.envs.factory import make_vec_env
-    from dpfrl.training.acting import EnvLoop
-    from dpfrl.training.evaluation import _env_options, _Recorder
+    from dpfrl.training.evaluation import EvaluationLoop
     from dpfrl.training.trainer import resolve_device
 
     dev = resolve_device(device)
     model.to(dev)
-    env = make_vec_env(config.env.name, _env_options(config, True), 1, seed, config.env.wrappers)
     particles, log_weights, ess, true_state, exact = [], [], [], [], []
     episode_return = None
-    try:
-        loop = EnvLoop(model, env, torch.Generator(device=dev).manual_seed(seed), dev, deterministic)
-        obs, info = loop.reset(seed)
-        try:
-            recorder = _Recorder(env, obs, info)
-        except ValueError:  # an env without frames: the video shows the particle cloud alone
-            recorder = None
-        raw = env.unwrapped
+    with EvaluationLoop(model, config, 1, seed, dev, deterministic, frames=True) as run:
+        raw = run.env.unwrapped
         for _ in range(max_steps):
             if hasattr(raw, "true_state"):  # the state behind the observation this step reads
                 true_state.append(int(np.asarray(raw.true_state)[0]))
             if hasattr(raw, "exact_belief"):
                 exact.append(np.asarray(raw.exact_belief)[0])
-            step = loop.step()
+            step, ended = run.step()
             belief = find_belief(step.out.state.core)
             particles.append(belief.particles[0].double().cpu().numpy())
             log_weights.append(belief.log_weights[0].double().cpu().numpy())
             ess.append(float(belief.effective_sample_size()[0]))
-            done = bool(np.asarray(step.info["episode_done"], dtype=bool)[0])
-            if recorder is not None:
-                recorder.add(step.obs, step.info, done)
-            if done:
-                episode_return = float(np.asarray(step.info["episode_return"], np.float64)[0])
+            episode_return = ended.return_of(0)
+            if episode_return is not None:
                 break
-    finally:
-        env.close()
-    frames = recorder.frames[:len(particles)] if recorder is not None else None
+    # without frames (an env that has none) the video shows the particle cloud alone
+    frames = run.recorder.frames[:len(particles)] if run.recorder is not None else None
     return BeliefEpisode(np.stack(particles), np.stack(log_weights), np.asarray(ess), frames, episode_return,
                          np.asarray(true_state) if true_state else None, np.stack(exact) if exact else None)
 
@@ -294,8 +279,9 @@ def add_parser(subparsers):
 
 
 def cmd_visualize(args) -> int:
+    from dpfrl.envs.video import write_video
     from dpfrl.experiments.report import model_name
-    from dpfrl.training.evaluation import _write_video, load_policy
+    from dpfrl.training.evaluation import load_policy
 
     steps = _parse_steps(args.steps)
     if args.max_steps < 1:
@@ -332,6 +318,6 @@ def cmd_visualize(args) -> int:
             extra["exact_belief"] = ep.exact_belief
     np.savez(out / "belief.npz", particles=ep.particles, log_weights=ep.log_weights, ess=ep.ess, pca=proj,
              explained_variance=explained, steps=np.asarray(steps), **extra)
-    _write_video(out / f"belief.{args.video_format}", video_frames(ep, proj))
+    write_video(out / f"belief.{args.video_format}", video_frames(ep, proj))
     print(f"visualize: {len(ep.ess)} steps ({ended}); wrote {', '.join(str(p) for p in paths if p.exists())}")
     return 0

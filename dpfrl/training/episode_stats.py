@@ -1,40 +1,79 @@
-"""Finished-episode statistics of a vector env, read from the info arrays every env of ours reports."""
+"""Finished-episode statistics of a vector env, read from the info arrays every env of ours reports.
+
+:func:`finished_episodes` is the one reader of those arrays (``info["episode_done"]``, ``["episode_return"]``
+and any extra metric ``["episode_<name>"]``); training's :class:`EpisodeStats`, evaluation and the belief
+pictures all read the episodes that ended on a step through it.
+"""
 
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-__all__ = ["EpisodeStats"]
+__all__ = ["EpisodeStats", "FinishedEpisodes", "finished_episodes"]
+
+CORE_KEYS = ("episode_return", "episode_done", "episode_length")
+"""The info arrays every env reports; any other ``episode_<name>`` array is an extra per-episode metric."""
+METRIC_PREFIX = "episode_"
+
+
+@dataclass(frozen=True)
+class FinishedEpisodes:
+    """The scoring episodes that ended on one step of a vector env, in env order."""
+
+    envs: np.ndarray
+    """int64 ``[k]``: the envs whose episode ended, ascending."""
+    returns: np.ndarray
+    """float64 ``[k]``: their returns."""
+    metrics: dict[str, np.ndarray] = field(default_factory=dict)
+    """Extra per-episode metrics by name (``success`` for ``info["episode_success"]``), float64 ``[k]`` each."""
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def return_of(self, env: int) -> float | None:
+        """The return of env ``env``'s episode if it ended on this step, else None."""
+        hit = np.flatnonzero(self.envs == env)
+        return float(self.returns[hit[0]]) if hit.size else None
+
+
+def finished_episodes(info: dict[str, Any]) -> FinishedEpisodes:
+    """The episodes that ended on the step that returned ``info`` (none where it has no ``episode_done``)."""
+    done = np.asarray(info.get("episode_done", ()), dtype=bool)
+    envs = np.flatnonzero(done)
+    if not envs.size:
+        return FinishedEpisodes(envs, np.zeros(0))
+    returns = np.asarray(info["episode_return"], dtype=np.float64)[done]
+    metrics = {key[len(METRIC_PREFIX):]: np.asarray(value, dtype=np.float64)[done] for key, value in info.items()
+               if key.startswith(METRIC_PREFIX) and key not in CORE_KEYS}
+    return FinishedEpisodes(envs, returns, metrics)
 
 
 class EpisodeStats:
     """Finished scoring episodes: a window of recent returns and the last return of every env, plus a window
     of any extra per-episode metric the env reports as ``info["episode_<name>"]`` (navigation: success, SPL)."""
 
-    CORE_KEYS = ("episode_return", "episode_done", "episode_length")
-
     def __init__(self, num_envs: int, window: int = 100):
         self.window = window
         self.recent: deque[float] = deque(maxlen=window)
         self.extras: dict[str, deque[float]] = {}
+        """Windows of the extra metrics, keyed ``episode_<name>`` as the env reports them."""
         self.last = np.full(num_envs, np.nan)
         self.episodes = 0
 
     def add(self, info: dict[str, Any]) -> None:
-        done = np.asarray(info.get("episode_done", ()), dtype=bool)
-        if not done.any():
+        """Count the episodes that ended on the step that returned ``info``."""
+        ended = finished_episodes(info)
+        if not len(ended):
             return
-        returns = np.asarray(info["episode_return"], dtype=np.float64)
-        self.recent.extend(returns[done].tolist())
-        self.last[done] = returns[done]
-        self.episodes += int(done.sum())
-        for key, value in info.items():
-            if key.startswith("episode_") and key not in self.CORE_KEYS:
-                values = np.asarray(value, dtype=np.float64)[done].tolist()
-                self.extras.setdefault(key, deque(maxlen=self.window)).extend(values)
+        self.recent.extend(ended.returns.tolist())
+        self.last[ended.envs] = ended.returns
+        self.episodes += len(ended)
+        for name, values in ended.metrics.items():
+            self.extras.setdefault(METRIC_PREFIX + name, deque(maxlen=self.window)).extend(values.tolist())
 
     def mean_recent(self) -> float | None:
         return float(np.mean(self.recent)) if self.recent else None

@@ -30,19 +30,19 @@ import numpy as np
 import torch
 
 from dpfrl.envs.factory import accepts_option, make_vec_env
+from dpfrl.envs.video import FrameRecorder, check_video_path, write_video
 from dpfrl.models.actor_critic import ActorCritic
 from dpfrl.networks.batchnorm import needs_batch
-from dpfrl.training.acting import EnvLoop, model_precision
+from dpfrl.perf.precision import Precision
+from dpfrl.training.acting import EnvLoop, Transition, model_precision
 from dpfrl.training.checkpoint import find_checkpoint, load_checkpoint, load_state
 from dpfrl.training.config import TrainConfig, check_seed, stored_config
-from dpfrl.training.episode_stats import EpisodeStats
+from dpfrl.training.episode_stats import FinishedEpisodes, finished_episodes
 from dpfrl.training.trainer import build_model, resolve_device
 
-__all__ = ["DEFAULT_EVAL_SEED", "VIDEO_SUFFIXES", "evaluate", "load_policy"]
+__all__ = ["DEFAULT_EVAL_SEED", "EvaluationLoop", "eval_env_options", "evaluate", "load_policy"]
 
 DEFAULT_EVAL_SEED = 12345
-VIDEO_SUFFIXES = (".gif", ".mp4")
-VIDEO_FPS = 10
 
 
 def load_policy(path: str | Path, device: str = "cpu") -> tuple[ActorCritic, TrainConfig, dict[str, Any]]:
@@ -65,6 +65,79 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ActorCritic, Tra
     return model, config, ckpt
 
 
+class EvaluationLoop:
+    """A policy playing a fresh evaluation env: an :class:`~dpfrl.training.acting.EnvLoop` on ``num_envs`` envs of
+    ``config``'s env (on its validation split, see :func:`eval_env_options`), env and generator seeded with ``seed``,
+    reset, with fresh beliefs. With ``frames`` it records env 0's frames over its first scoring episode where the
+    env has frames (:attr:`recorder`; :mod:`dpfrl.envs.video`). A context manager: leaving it closes the env.
+
+    :func:`evaluate` and ``dpfrl visualize`` play their episodes through it.
+    """
+
+    def __init__(self, model: ActorCritic, config: TrainConfig, num_envs: int, seed: int, device: torch.device,
+                 deterministic: bool = True, precision: Precision | None = None, frames: bool = False):
+        self.env = make_vec_env(config.env.name, eval_env_options(config, frames), num_envs, seed, config.env.wrappers)
+        try:
+            self.loop = EnvLoop(model, self.env, torch.Generator(device=device).manual_seed(seed), device, deterministic,
+                                precision)
+            obs, info = self.loop.reset(seed)
+            self.recorder = FrameRecorder.start(self.env, obs, info) if frames else None
+            """Env 0's frames; None without ``frames`` or for an env without frames."""
+        except BaseException:
+            self.env.close()
+            raise
+
+    def step(self) -> tuple[Transition, FinishedEpisodes]:
+        """One step of every env: the transition and the scoring episodes that ended on it."""
+        step = self.loop.step()
+        ended = finished_episodes(step.info)
+        if self.recorder is not None:
+            self.recorder.add(step.obs, step.info, ended.return_of(0) is not None)
+        return step, ended
+
+    def close(self) -> None:
+        self.env.close()
+
+    def __enter__(self) -> EvaluationLoop:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _Tally:
+    """What :func:`evaluate` reports, gathered step by step: returns and extra metrics of the ended episodes (in
+    order), and the mean ESS and belief diagnostics of each step."""
+
+    def __init__(self) -> None:
+        self.returns: list[float] = []
+        self.metrics: dict[str, list[float]] = {}
+        self.ess: list[float] = []
+        self.diagnostics: dict[str, list[torch.Tensor]] = {}
+
+    def add(self, step: Transition, ended: FinishedEpisodes) -> None:
+        self.ess.append(float(step.out.ess.float().mean()))
+        for key, value in (step.out.diagnostics or {}).items():
+            self.diagnostics.setdefault(key, []).append(value.float().mean())
+        self.returns.extend(ended.returns.tolist())
+        for name, values in ended.metrics.items():
+            self.metrics.setdefault(name, []).extend(values.tolist())
+
+    def result(self, episodes: int, settings: dict[str, Any]) -> dict[str, Any]:
+        """The statistics of the first ``episodes`` episodes (and of every step), ``settings`` after the returns."""
+        returns = self.returns[:episodes]
+        arr = np.asarray(returns)
+        result = {"episodes": len(returns), "mean": float(arr.mean()), "std": float(arr.std()), "min": float(arr.min()),
+                  "max": float(arr.max()), "returns": returns, **settings}
+        result["mean_ess"] = float(np.mean(self.ess)) if self.ess else float("nan")
+        result.update({f"mean_{key}": float(torch.stack(values).mean()) for key, values in self.diagnostics.items()})
+        kept = {name: values[:episodes] for name, values in self.metrics.items()}
+        result.update({name: float(np.mean(values)) for name, values in kept.items()})
+        if kept:
+            result["episode_metrics"] = kept
+        return result
+
+
 @torch.no_grad()
 def evaluate(model: ActorCritic, config: TrainConfig, episodes: int, seed: int = DEFAULT_EVAL_SEED,
              deterministic: bool = True, num_envs: int | None = None, video_path: str | Path | None = None,
@@ -76,7 +149,8 @@ def evaluate(model: ActorCritic, config: TrainConfig, episodes: int, seed: int =
     ``video_path`` (.gif or .mp4, never overwritten) records env 0's first complete episode; envs that can
     report their clean frame (Atari's ``return_clean_frame``) show it to the left of the policy's view; envs with
     a ``video_frame(i)`` method draw the frame themselves (navigation: RGB, depth and a top-down map with the
-    path so far and the goal). The model is moved to ``device``; its forward passes run in ``precision``
+    path so far and the goal; Mountain Hike: the true path so far and the observations over the reward map); see
+    :mod:`dpfrl.envs.video`. The model is moved to ``device``; its forward passes run in ``precision``
     (default: the config's; :mod:`dpfrl.perf.precision`). Extra per-episode metrics: see the module docstring.
     """
     if episodes < 1:
@@ -85,65 +159,43 @@ def evaluate(model: ActorCritic, config: TrainConfig, episodes: int, seed: int =
     if seed == config.seed:
         warnings.warn(f"evaluation seed {seed} equals the training seed; the env replays training episodes",
                       stacklevel=2)
-    video = _check_video_path(video_path)
+    video = check_video_path(video_path)
     dev = resolve_device(device)
     model.to(dev)
     amp = model_precision(precision or config.precision, model, dev)
     was_training = model.training
     model.eval()
-    n = int(num_envs or min(episodes, 16))
-    if needs_batch(model):  # batch statistics over the envs of a step need two or more
-        n = max(n, 2)
-    env = make_vec_env(config.env.name, _env_options(config, video is not None), n, seed, config.env.wrappers)
     try:
-        loop = EnvLoop(model, env, torch.Generator(device=dev).manual_seed(seed), dev, deterministic, amp)
-        obs, info = loop.reset(seed)
-        recorder = _Recorder(env, obs, info) if video is not None else None
-        returns: list[float] = []
-        extras: dict[str, list[float]] = {}
-        ess: list[float] = []
-        diagnostics: dict[str, list[torch.Tensor]] = {}
-        while len(returns) < episodes or (recorder is not None and not recorder.finished):
-            step = loop.step()
-            ess.append(float(step.out.ess.float().mean()))
-            for key, value in (step.out.diagnostics or {}).items():
-                diagnostics.setdefault(key, []).append(value.float().mean())
-            done_eps = np.asarray(step.info["episode_done"], dtype=bool)
-            returns.extend(np.asarray(step.info["episode_return"], np.float64)[done_eps].tolist())
-            _add_episode_metrics(extras, step.info, done_eps)
-            if recorder is not None and not recorder.finished:
-                recorder.add(step.obs, step.info, bool(done_eps[0]))
+        with EvaluationLoop(model, config, _num_envs(model, episodes, num_envs), seed, dev, deterministic, amp,
+                            frames=video is not None) as run:
+            if video is not None and run.recorder is None:
+                raise ValueError(f"video: env {type(run.env).__name__} has no frames to record (no render, no images)")
+            tally = _play(run, episodes)
     finally:
-        env.close()
         model.train(was_training)
-    if recorder is not None and video is not None:
-        _write_video(video, recorder.frames)
-    returns = returns[:episodes]
-    arr = np.asarray(returns)
-    result = {"episodes": len(returns), "mean": float(arr.mean()), "std": float(arr.std()), "min": float(arr.min()),
-              "max": float(arr.max()), "returns": returns, "deterministic": bool(deterministic), "seed": int(seed),
-              "mean_ess": float(np.mean(ess)) if ess else float("nan")}
-    result.update({f"mean_{key}": float(torch.stack(values).mean()) for key, values in diagnostics.items()})
-    kept = {name: values[:episodes] for name, values in extras.items()}
-    result.update({name: float(np.mean(values)) for name, values in kept.items()})
-    if kept:
-        result["episode_metrics"] = kept
-    return result
+    if video is not None and run.recorder is not None:
+        write_video(video, run.recorder.frames)
+    return tally.result(episodes, {"deterministic": bool(deterministic), "seed": int(seed)})
 
 
-def _add_episode_metrics(extras: dict[str, list[float]], info: dict[str, Any], done: np.ndarray) -> None:
-    """Append the env's extra per-episode metrics (``info["episode_<name>"]``) of the episodes that ended."""
-    if not done.any():
-        return
-    for key, value in info.items():
-        if key.startswith("episode_") and key not in EpisodeStats.CORE_KEYS:
-            extras.setdefault(key[len("episode_"):], []).extend(np.asarray(value, np.float64)[done].tolist())
+def _num_envs(model: ActorCritic, episodes: int, num_envs: int | None) -> int:
+    """``num_envs``, by default one per episode up to 16; at least 2 for a model that needs batch statistics."""
+    n = int(num_envs or min(episodes, 16))
+    return max(n, 2) if needs_batch(model) else n  # batch statistics over the envs of a step need two or more
 
 
-def _env_options(config: TrainConfig, video: bool) -> dict[str, Any]:
-    """The env options. Env families with a ``split`` option run on their validation split (with the config's
-    ``validation_options``); for a video, ``return_clean_frame`` is set where the env family takes it (Atari),
-    so the video shows the clean frame beside the policy's flickered view."""
+def _play(run: EvaluationLoop, episodes: int) -> _Tally:
+    """Step until ``episodes`` episodes have ended and the video (if any) has env 0's first episode."""
+    tally = _Tally()
+    while len(tally.returns) < episodes or (run.recorder is not None and not run.recorder.finished):
+        tally.add(*run.step())
+    return tally
+
+
+def eval_env_options(config: TrainConfig, video: bool) -> dict[str, Any]:
+    """The env options of an evaluation. Env families with a ``split`` option run on their validation split (with
+    the config's ``validation_options``); for a video, ``return_clean_frame`` is set where the env family takes it
+    (Atari), so the video shows the clean frame beside the policy's flickered view."""
     options = dict(config.env.options)
     if accepts_option(config.env.name, "split"):
         options.update(config.env.validation_options)
@@ -151,91 +203,3 @@ def _env_options(config: TrainConfig, video: bool) -> dict[str, Any]:
     if video and accepts_option(config.env.name, "return_clean_frame"):
         options["return_clean_frame"] = True
     return options
-
-
-# ----------------------------------------------------------------------------- video
-def _check_video_path(video_path) -> Path | None:
-    if video_path is None:
-        return None
-    path = Path(video_path)
-    if path.suffix.lower() not in VIDEO_SUFFIXES:
-        raise ValueError(f"video: expected a .gif or .mp4 path, got {str(path)!r}")
-    if path.exists():
-        raise FileExistsError(f"video: {path} already exists; refusing to overwrite it (remove it or pick a new name)")
-    return path
-
-
-class _Recorder:
-    """Frames of env 0 from the reset until its first scoring episode ends."""
-
-    def __init__(self, env, obs, info):
-        self.env, self.finished, self.frames = env, False, []
-        self.own_frames = callable(getattr(env, "video_frame", None))  # envs that draw their own (navigation)
-        self.hike = hasattr(env, "true_position") and hasattr(env, "render")
-        self.image = len(env.single_observation_space.shape or ()) == 3
-        self.true: list[np.ndarray] = []
-        self.observed: list[np.ndarray] = []
-        if not (self.own_frames or self.hike or self.image or _render(env) is not None):
-            raise ValueError(f"video: env {type(env).__name__} has no frames to record (no render, no images)")
-        self.add(obs, info, False)
-
-    def add(self, obs, info, done: bool) -> None:
-        if self.own_frames:
-            self.frames.append(self.env.video_frame(0))
-        elif self.hike:
-            self.true.append(self.env.true_position[0])
-            self.observed.append(np.asarray(obs[0, :2], np.float64) / 10.0)
-            self.frames.append(hike_frame(np.stack(self.true), np.stack(self.observed)))
-        elif self.image:
-            raw = info.get("raw_frame") if isinstance(info, dict) else None
-            self.frames.append(image_frame(obs[0], None if raw is None else raw[0]))
-        else:
-            self.frames.append(_render(self.env))
-        self.finished = done
-
-
-def _render(env) -> np.ndarray | None:
-    try:
-        frame = env.render()
-    except (NotImplementedError, AttributeError, TypeError):
-        return None
-    if isinstance(frame, (list, tuple)) and frame:
-        frame = frame[0]
-    return np.asarray(frame, np.uint8) if isinstance(frame, np.ndarray) and frame.ndim == 3 else None
-
-
-def hike_frame(true_positions: np.ndarray, observed_positions: np.ndarray) -> np.ndarray:
-    """Mountain Hike frame: the true path so far ending at the current position, and the observations."""
-    from dpfrl.envs.mountain_hike import render_trajectory
-
-    return render_trajectory(true_positions, observed_positions)
-
-
-def _to_rgb(image: np.ndarray) -> np.ndarray:
-    """``[C, H, W]`` (C = 1 or 3; otherwise the last channel) or ``[H, W]`` uint8 -> ``[H, W, 3]``."""
-    image = np.asarray(image)
-    if image.ndim == 3:
-        image = np.transpose(image, (1, 2, 0)) if image.shape[0] == 3 else image[-1]
-    if image.ndim == 2:
-        image = np.repeat(image[..., None], 3, axis=-1)
-    return np.clip(image, 0, 255).astype(np.uint8)
-
-
-def image_frame(policy_view: np.ndarray, raw_frame: np.ndarray | None = None, scale: int = 3) -> np.ndarray:
-    """The policy's observation upscaled ``scale`` times, with the clean frame (if any) to its left."""
-    views = [_to_rgb(policy_view)] if raw_frame is None else [_to_rgb(raw_frame), _to_rgb(policy_view)]
-    frame = np.concatenate(views, axis=1)
-    return np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1)
-
-
-def _write_video(path: Path, frames: list[np.ndarray]) -> None:
-    import imageio.v2 as iio2
-    import imageio.v3 as iio3
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix.lower() == ".gif":
-        iio3.imwrite(path, np.stack(frames), duration=1000 // VIDEO_FPS, loop=0)
-        return
-    h, w = frames[0].shape[:2]  # yuv420p needs even sizes
-    padded = [np.pad(f, ((0, h % 2), (0, w % 2), (0, 0))) for f in frames]
-    iio2.mimwrite(path, padded, format="FFMPEG", fps=VIDEO_FPS, macro_block_size=1)  # type: ignore[arg-type]
