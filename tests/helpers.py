@@ -28,14 +28,7 @@ def train_stopped_after(config: TrainConfig, run_dir, updates: int = 2) -> dict:
     from dpfrl.training.trainer import Trainer
 
     trainer = Trainer(config, run_dir, progress=False)
-    update = trainer.update
-
-    def update_then_stop(rollout):
-        terms = update(rollout)
-        trainer._stop = trainer.updates == updates
-        return terms
-
-    trainer.update = update_then_stop
+    trainer.stop_after_updates = updates
     return trainer.train()
 
 

@@ -354,14 +354,7 @@ def test_normaliser_and_linear_schedule_resume_bit_for_bit(tmp_path):
                                  algo=dataclasses.replace(base.algo, lr_schedule="linear"))
     full = run(config, tmp_path / "full")
     half = Trainer(config, tmp_path / "split", progress=False)
-    update = half.update
-
-    def update_then_stop(rollout):  # as SIGINT after the second update: the same config, stopped half-way
-        terms = update(rollout)
-        half._stop = half.updates == 2
-        return terms
-
-    half.update = update_then_stop
+    half.stop_after_updates = 2  # as SIGINT after the second update: the same config, stopped half-way
     assert half.train()["step"] == 64
     split = run(config, tmp_path / "split", resume=load_checkpoint(tmp_path / "split"))
     assert "obs_norm.mean" in full and float(full["obs_norm.count"]) > 100

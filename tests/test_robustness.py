@@ -488,19 +488,12 @@ def test_interrupt_exits_3_and_resume_equals_the_uninterrupted_metrics(tmp_path,
     full, split = tmp_path / "full", tmp_path / "split"
     args = [*TRAIN, "--total-steps", 100, *TINY, "--set", "checkpoint_interval=1000"]
     assert run_cli(*args, "--run-dir", full) == 0
-    update = Trainer.update
-
-    def interrupt_after_3(self, rollout):  # 30 steps: between the log lines at 20 and 40
-        terms = update(self, rollout)
-        self._stop = self._stop or self.updates == 3
-        return terms
-
-    monkeypatch.setattr(Trainer, "update", interrupt_after_3)
+    monkeypatch.setattr(Trainer, "stop_after_updates", 3)  # 30 steps: between the log lines at 20 and 40
     assert run_cli(*args, "--run-dir", split) == 3
     summary = json.loads((split / "summary.json").read_text())
     assert summary["status"] == "interrupted" and summary["exit_code"] == 3 and summary["step"] == 30
     assert [line["step"] for line in _without_timing(split / "metrics.jsonl")] == [20]
-    monkeypatch.setattr(Trainer, "update", update)
+    monkeypatch.undo()
     assert run_cli("train", "--resume", split, "--no-progress") == 0
     assert _without_timing(split / "metrics.jsonl") == _without_timing(full / "metrics.jsonl")
     a = torch.load(full / "checkpoints/last.pt", weights_only=True)["model"]
@@ -515,17 +508,10 @@ def test_sweep_resumes_an_interrupted_trial(tmp_path, monkeypatch):
     overrides = tuple(kv for kv in TINY if kv not in ("--set", "--no-progress"))
     config = resolve_config(RunSpec("mountain-hike-l0", total_steps=60, overrides=overrides))
     params = {"config": config.to_dict(), "run_dir": str(tmp_path / "trial"), "preset": "mountain-hike-l0", "name": "t"}
-    update = Trainer.update
-
-    def interrupt_after_2(self, rollout):
-        terms = update(self, rollout)
-        self._stop = self._stop or self.updates == 2
-        return terms
-
-    monkeypatch.setattr(Trainer, "update", interrupt_after_2)
+    monkeypatch.setattr(Trainer, "stop_after_updates", 2)
     assert run_trial(params)["status"] == "interrupted"
     assert trial_state(tmp_path / "trial", config) == "resume"
-    monkeypatch.setattr(Trainer, "update", update)
+    monkeypatch.undo()
     result = run_trial(params)
     assert result["action"] == "resumed" and result["status"] == "finished" and result["step"] == 60
     assert trial_state(tmp_path / "trial", config) == "finished"
@@ -691,19 +677,9 @@ def _interrupt(*args, **kwargs):
     raise KeyboardInterrupt  # what Ctrl-C raises outside the training loop
 
 
-def _stop_after(updates: int):
-    update = Trainer.update
-
-    def stop(self, rollout):
-        terms = update(self, rollout)
-        self._stop = self._stop or self.updates == updates
-        return terms
-    return stop
-
-
 def test_interrupt_before_the_first_metrics_line_leaves_a_drawable_run(tmp_path, monkeypatch, capsys):
     run = tmp_path / "run"
-    monkeypatch.setattr(Trainer, "update", _stop_after(1))  # step 10, before the line at step 20
+    monkeypatch.setattr(Trainer, "stop_after_updates", 1)  # step 10, before the line at step 20
     assert run_cli(*TRAIN, "--total-steps", 40, *TINY, "--run-dir", run) == 3
     assert json.loads((run / "summary.json").read_text())["status"] == "interrupted"
     assert (run / "metrics.jsonl").read_text() == "" and (run / "learning_curve.png").exists()

@@ -55,6 +55,19 @@ def test_stopped_and_resumed_run_equals_uninterrupted(tmp_path, kind, algo, bptt
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_stop_after_updates_and_request_stop_stop_as_an_interrupt(tmp_path):
+    config = tiny_config()
+    per_update = config.algo.num_envs * config.algo.num_steps
+    trainer = Trainer(config, tmp_path / "a", progress=False)
+    trainer.stop_after_updates = 3
+    summary = trainer.train()
+    assert (summary["status"], summary["updates"], summary["step"]) == ("interrupted", 3, 3 * per_update)
+    assert load_checkpoint(tmp_path / "a")["step"] == 3 * per_update
+    trainer = Trainer(config, tmp_path / "b", progress=False)
+    trainer.request_stop()  # before the loop: the first update still runs, as after a Ctrl-C in it
+    assert trainer.train()["updates"] == 1
+
+
 def test_checkpoint_loads_weights_only_and_round_trip_gives_identical_actions(tmp_path):
     trainer, _ = train(tiny_config(), tmp_path / "run")
     data = torch.load(tmp_path / "run/checkpoints/last.pt", weights_only=True)

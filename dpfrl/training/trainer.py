@@ -71,7 +71,16 @@ def make_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.O
 
 
 class Trainer:
-    """One run of ``config`` writing into ``run_dir``; pass a loaded checkpoint as ``resume`` to continue."""
+    """One run of ``config`` writing into ``run_dir``; pass a loaded checkpoint as ``resume`` to continue.
+
+    A run stops early, as on SIGINT or SIGTERM (after the update in progress, with a checkpoint, status
+    ``interrupted``), when :meth:`request_stop` is called or :attr:`stop_after_updates` is reached.
+    """
+
+    stop_after_updates: int | None = None
+    """Stop after the update that brings :attr:`updates` to this number, as an interrupt does; None: train to
+    ``total_steps``. Set it on a trainer, or on the class to stop the runs that the command line, ``dpfrl.train``
+    or a sweep start in this process (tests set it with pytest's ``monkeypatch.setattr``)."""
 
     def __init__(self, config: TrainConfig, run_dir: Path, resume: dict[str, Any] | None = None,
                  progress: bool = True):
@@ -112,6 +121,10 @@ class Trainer:
         self.logger: RunLogger | None = None  # opened by train(): nothing is written before it
         self._stop = False
 
+    def request_stop(self) -> None:
+        """Stop after the update in progress, as SIGINT or SIGTERM do (safe to call from a signal handler)."""
+        self._stop = True
+
     # ----- collection -----
     def collect(self) -> Rollout:
         """Run ``num_steps`` steps of every env with the current policy."""
@@ -138,7 +151,8 @@ class Trainer:
 
     # ----- loop -----
     def train(self) -> dict[str, Any]:
-        """Train to ``total_steps`` (or until SIGINT/SIGTERM); returns the summary written to summary.json.
+        """Train to ``total_steps`` (or until SIGINT/SIGTERM or an early stop, see the class docstring); returns the
+        summary written to summary.json.
 
         Raises NonFiniteError on the first NaN or inf (loss, gradients, parameters, optimiser state, or the
         forward pass), without writing a checkpoint; :attr:`checkpoint_step` is then the step of the last one.
@@ -165,7 +179,7 @@ class Trainer:
                 if self.step - last_ckpt >= cfg.checkpoint_interval:
                     self.save()
                     last_ckpt = self.step
-                if self._stop:
+                if self._stop or self.updates == self.stop_after_updates:
                     status = "interrupted"  # the open interval's terms go into the checkpoint, not a metrics line
                     break
             self.save()
@@ -206,11 +220,11 @@ class Trainer:
 
     # ----- signals -----
     def _install_signal_handlers(self):
-        def request_stop(signum, frame):
-            self._stop = True
+        def on_signal(signum, frame):
+            self.request_stop()
 
         try:
-            return {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+            return {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         except ValueError:  # not the main thread (e.g. a Ray worker thread): no handlers
             return {}
 
