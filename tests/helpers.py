@@ -1,6 +1,8 @@
-"""Small configs shared by the tests, and a loader for the scripts under benchmarks/."""
+"""Small configs shared by the tests, the shared tiny run's size, and a loader for the scripts under benchmarks/."""
 
+import hashlib
 import importlib.util
+import shutil
 from pathlib import Path
 
 from dpfrl.belief.particle_filter import BeliefConfig
@@ -30,6 +32,36 @@ def train_stopped_after(config: TrainConfig, run_dir, updates: int = 2) -> dict:
     trainer = Trainer(config, run_dir, progress=False)
     trainer.stop_after_updates = updates
     return trainer.train()
+
+
+TINY_CLI = ["--set", "model.hidden_size=8", "--set", "model.belief.num_particles=2", "--set", "model.belief.num_mgf_features=4",
+            "--set", "model.action_encoding=4", "--set", "model.obs_hidden=[8]", "--set", "algo.num_envs=2",
+            "--set", "log_interval=20", "--set", "checkpoint_interval=20", "--no-progress"]
+"""``dpfrl train`` flags of a tiny model on two envs, logging and checkpointing every 20 agent steps."""
+
+TINY_RUN_STEPS = 160
+"""The length of the session's shared tiny run (``tiny_run`` in tests/conftest.py): ``dpfrl train --preset
+mountain-hike-l0`` with :data:`TINY_CLI`, long enough for each of its two envs to end a 75-step episode."""
+
+
+def copy_run(run: Path, dest: Path) -> Path:
+    """A copy of the run directory ``run`` at ``dest``, to change (the shared runs are read-only)."""
+    shutil.copytree(run, dest, symlinks=True)
+    return dest
+
+
+def tree_digest(root: Path) -> dict[str, str]:
+    """Checksums of every file (and the target of every link) under ``root``, by relative path."""
+    out = {}
+    for path in sorted(Path(root).rglob("*")):
+        rel = str(path.relative_to(root))
+        if path.is_symlink():
+            out[rel] = "-> " + str(path.readlink())
+        elif path.is_file():
+            out[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
+        else:
+            out[rel] = "dir"
+    return out
 
 
 def load_benchmark(name: str):

@@ -8,10 +8,7 @@ import sys
 import pytest
 
 from dpfrl.experiments.cli import main
-
-TINY = ["--set", "model.hidden_size=8", "--set", "model.belief.num_particles=2", "--set", "model.belief.num_mgf_features=4",
-        "--set", "model.action_encoding=4", "--set", "model.obs_hidden=[8]", "--set", "algo.num_envs=2",
-        "--set", "log_interval=20", "--set", "checkpoint_interval=20", "--no-progress"]
+from tests.helpers import TINY_CLI
 
 
 def run_cli(*args):
@@ -43,17 +40,17 @@ def test_bad_train_input_exits_2_and_writes_nothing(tmp_path, capsys, args, need
 
 def test_train_eval_resume_and_refusals(tmp_path, capsys):
     run_dir = tmp_path / "run"
-    assert run_cli("train", "--preset", "mountain-hike-l0", "--total-steps", 40, "--run-dir", run_dir, *TINY) == 0
+    assert run_cli("train", "--preset", "mountain-hike-l0", "--total-steps", 40, "--run-dir", run_dir, *TINY_CLI) == 0
     for name in ("config.json", "metrics.jsonl", "summary.json", "learning_curve.png", "checkpoints/last.pt"):
         assert (run_dir / name).exists(), name
     assert list((run_dir / "tb").iterdir())
     before = (run_dir / "metrics.jsonl").read_text()
     # an existing run directory is refused
-    assert run_cli("train", "--preset", "mountain-hike-l0", "--total-steps", 40, "--run-dir", run_dir, *TINY) == 2
+    assert run_cli("train", "--preset", "mountain-hike-l0", "--total-steps", 40, "--run-dir", run_dir, *TINY_CLI) == 2
     assert "exists" in capsys.readouterr().err
     assert (run_dir / "metrics.jsonl").read_text() == before
     # resume with different model flags is refused; with no flags it continues
-    assert run_cli("train", "--resume", run_dir, "--model", "gru", "--preset", "mountain-hike-l0", *TINY) == 2
+    assert run_cli("train", "--resume", run_dir, "--model", "gru", "--preset", "mountain-hike-l0", *TINY_CLI) == 2
     assert "differs" in capsys.readouterr().err
     assert run_cli("train", "--resume", run_dir, "--total-steps", 80, "--no-progress") == 0
     assert json.loads((run_dir / "summary.json").read_text())["step"] == 80
@@ -86,7 +83,7 @@ def test_sigint_writes_checkpoint_and_exits_cleanly(tmp_path):
 
     run_dir = tmp_path / "run"
     cmd = [sys.executable, "-m", "dpfrl.experiments.cli", "train", "--preset", "mountain-hike-l0", "--total-steps", "10000000",
-           "--run-dir", str(run_dir), *TINY]
+           "--run-dir", str(run_dir), *TINY_CLI]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     metrics = run_dir / "metrics.jsonl"  # exists from the start; its first line comes after a few updates

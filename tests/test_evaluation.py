@@ -10,48 +10,36 @@ import numpy as np
 import pytest
 import torch
 
-from dpfrl.belief.particle_filter import BeliefConfig
 from dpfrl.envs.factory import make_vec_env
 from dpfrl.envs.video import image_frame
 from dpfrl.errors import CheckpointError
 from dpfrl.experiments.plotting import plot_learning_curve, read_metrics
 from dpfrl.models.actor_critic import ModelConfig
 from dpfrl.training.acting import EnvLoop
-from dpfrl.training.config import AlgoConfig, EnvConfig, TrainConfig
+from dpfrl.training.config import EnvConfig, TrainConfig
 from dpfrl.training.evaluation import EvaluationLoop, evaluate, load_policy
-from dpfrl.training.trainer import Trainer, build_model
+from dpfrl.training.trainer import build_model
+from tests.helpers import TINY_RUN_STEPS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    """A tiny DPFRL run on Mountain Hike (400 agent steps), trained once for the module."""
-    cfg = TrainConfig(
-        env=EnvConfig(name="mountain-hike"),
-        model=ModelConfig(hidden_size=16, action_encoding=8, obs_hidden=(16, 16),
-                          belief=BeliefConfig(num_particles=4, num_mgf_features=8)),
-        algo=AlgoConfig(num_envs=4), total_steps=400, log_interval=200, checkpoint_interval=200)
-    path = tmp_path_factory.mktemp("eval") / "run"
-    Trainer(cfg, path, progress=False).train()
-    return path
+def policy(tiny_run):
+    """The policy of the session's tiny DPFRL run on Mountain Hike (tests/conftest.py)."""
+    return load_policy(tiny_run)
 
 
-@pytest.fixture(scope="module")
-def policy(run_dir):
-    return load_policy(run_dir)
-
-
-def test_load_policy_from_dir_and_file(run_dir, policy):
+def test_load_policy_from_dir_and_file(tiny_run, policy):
     model, config, ckpt = policy
     assert not model.training
-    assert config.env.name == "mountain-hike" and config.model.belief.num_particles == 4
-    assert ckpt["step"] == 400
-    model2, _, _ = load_policy(run_dir / "checkpoints" / "last.pt")
+    assert config.env.name == "mountain-hike" and config.model.belief.num_particles == 2
+    assert ckpt["step"] == TINY_RUN_STEPS
+    model2, _, _ = load_policy(tiny_run / "checkpoints" / "last.pt")
     for (k, a), (_, b) in zip(model.state_dict().items(), model2.state_dict().items(), strict=True):
         assert torch.equal(a, b), k
     with pytest.raises(CheckpointError):
-        load_policy(run_dir / "missing")
+        load_policy(tiny_run / "missing")
 
 
 def test_evaluate_returns_exactly_n_episodes(policy):
@@ -61,7 +49,7 @@ def test_evaluate_returns_exactly_n_episodes(policy):
     assert math.isfinite(result["mean"]) and math.isfinite(result["std"])
     assert result["min"] <= result["mean"] <= result["max"]
     assert result["deterministic"] is True and result["seed"] == 12345
-    assert 1.0 <= result["mean_ess"] <= 4.0 + 1e-6
+    assert 1.0 <= result["mean_ess"] <= config.model.belief.num_particles + 1e-6
 
 
 def test_evaluate_is_reproducible_and_seed_dependent(policy):
@@ -105,13 +93,25 @@ def test_visualize_plays_evaluations_first_episode(policy):
         np.testing.assert_array_equal(mine, theirs)
 
 
+def _gif_duration_ms(path) -> int:
+    """The total duration of a GIF (its writer merges equal consecutive frames into one, adding their durations)."""
+    from PIL import Image
+
+    with Image.open(path) as image:
+        total = 0
+        for index in range(image.n_frames):
+            image.seek(index)
+            total += image.info["duration"]
+    return total
+
+
 def test_video_gif_and_mp4(policy, tmp_path):
     model, config, _ = policy
     gif, mp4 = tmp_path / "hike.gif", tmp_path / "sub" / "hike.mp4"
     result = evaluate(model, config, episodes=2, video_path=gif)
     assert result["episodes"] == 2
     frames = iio3.imread(gif, index=None)
-    assert frames.shape[0] == 76  # the reset frame and the 75 steps of env 0's first episode
+    assert _gif_duration_ms(gif) == 76 * 100  # the reset frame and the 75 steps of env 0's first episode, at 10 fps
     assert frames.shape[1:3] == (256, 256)
     evaluate(model, config, episodes=1, video_path=mp4)
     assert mp4.stat().st_size > 0
@@ -181,14 +181,14 @@ def test_image_frame_side_by_side():
     assert frame[0, 0].tolist() == [0, 0, 0] and frame[0, -1].tolist() == [200, 200, 200]
 
 
-def test_plot_learning_curve(run_dir, tmp_path):
-    metrics = read_metrics(run_dir)
-    assert [m["step"] for m in metrics] == [200, 400]
+def test_plot_learning_curve(tiny_run, tmp_path):
+    metrics = read_metrics(tiny_run)
+    assert [m["step"] for m in metrics] == list(range(20, TINY_RUN_STEPS + 1, 20))
     assert any(m["episode_return"] is not None for m in metrics)
-    out = plot_learning_curve([run_dir, metrics], tmp_path / "curve.png", labels=["dpfrl", "again"],
+    out = plot_learning_curve([tiny_run, metrics], tmp_path / "curve.png", labels=["dpfrl", "again"],
                               references={"random": -361, "true-state oracle": -87.5}, title="Mountain Hike")
     assert out.read_bytes()[:8] == PNG_MAGIC
-    svg = plot_learning_curve(run_dir, tmp_path / "curve.svg")
+    svg = plot_learning_curve(tiny_run, tmp_path / "curve.svg")
     assert svg.read_text().lstrip().startswith("<?xml") and (tmp_path / "curve.png").exists()
     with pytest.raises(ValueError, match="labels"):
-        plot_learning_curve(run_dir, tmp_path / "x.png", labels=["a", "b"])
+        plot_learning_curve(tiny_run, tmp_path / "x.png", labels=["a", "b"])

@@ -10,11 +10,12 @@ import torch
 
 from dpfrl.errors import ConfigError
 from dpfrl.perf.precision import Precision, resolve_precision, supported_precisions
+from dpfrl.training.acting import model_precision
 from dpfrl.training.checkpoint import load_checkpoint
 from dpfrl.training.config import TrainConfig, apply_overrides, config_from_dict
 from dpfrl.training.evaluation import evaluate, load_policy
 from dpfrl.training.trainer import Trainer
-from tests.helpers import tiny_config
+from tests.helpers import TINY_RUN_STEPS, copy_run, tiny_config
 
 CPU = torch.device("cpu")
 needs_bf16 = pytest.mark.skipif("bf16" not in supported_precisions(CPU), reason="this CPU runs no bf16")
@@ -119,26 +120,27 @@ def test_bf16_is_deterministic_and_resumes_bit_for_bit(kind, algo, split, tmp_pa
 
 
 @needs_bf16
-def test_checkpoints_load_and_evaluate_in_either_precision(tmp_path):
-    """A bf16-trained checkpoint holds fp32 tensors; it evaluates in fp32 and in bf16, and an fp32 one in bf16."""
-    for trained in ("bf16", "fp32"):
-        _train(tiny_config(precision=trained, total_steps=80), tmp_path / trained)
-        model, config, _ = load_policy(tmp_path / trained)
+def test_checkpoints_load_and_evaluate_in_either_precision(tmp_path, tiny_run):
+    """A bf16-trained checkpoint holds fp32 tensors; it evaluates in fp32 and in bf16, and an fp32 one (the session's
+    tiny run) in bf16."""
+    _train(tiny_config(precision="bf16", total_steps=80), tmp_path / "bf16")
+    for run, trained in ((tmp_path / "bf16", "bf16"), (tiny_run, "fp32")):
+        model, config, _ = load_policy(run)
+        assert model_precision(config.precision, model, CPU).name == trained
         assert all(t.dtype == torch.float32 for t in model.state_dict().values() if t.is_floating_point())
         results = {p: evaluate(model, config, 4, seed=123, precision=p) for p in ("fp32", "bf16")}
         for result in results.values():
             assert result["episodes"] == 4 and np.isfinite(result["mean"])
 
 
-def test_resume_with_another_precision_is_refused_and_the_run_is_untouched(tmp_path, capsys):
+def test_resume_with_another_precision_is_refused_and_the_run_is_untouched(tmp_path, capsys, tiny_run):
     from dpfrl.experiments.cli import main
-    from tests.test_cli import TINY
 
-    run_dir = tmp_path / "run"
-    assert main(["train", "--preset", "mountain-hike-l0", "--total-steps", "40", "--run-dir", str(run_dir), *TINY]) == 0
+    run_dir = copy_run(tiny_run, tmp_path / "run")
     before = {p.name: p.read_bytes() for p in (run_dir / "metrics.jsonl", run_dir / "checkpoints/last.pt")}
     capsys.readouterr()
-    code = main(["train", "--resume", str(run_dir), "--total-steps", "80", "--set", "precision=bf16", "--no-progress"])
+    code = main(["train", "--resume", str(run_dir), "--total-steps", str(TINY_RUN_STEPS + 40), "--set", "precision=bf16",
+                 "--no-progress"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "precision" in err, err
     assert {p.name: p.read_bytes() for p in (run_dir / "metrics.jsonl", run_dir / "checkpoints/last.pt")} == before

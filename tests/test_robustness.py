@@ -8,7 +8,6 @@ non-finite value, 5 a storage error.
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 import shutil
@@ -23,30 +22,20 @@ import torch
 
 from dpfrl.experiments.cli import main
 from dpfrl.training.trainer import Trainer
+from tests.helpers import TINY_RUN_STEPS, copy_run
+from tests.helpers import tree_digest as tree
 
 SIZES = ["--set", "model.hidden_size=8", "--set", "model.action_encoding=4", "--set", "model.obs_hidden=[8]",
          "--set", "algo.num_envs=2", "--set", "log_interval=20", "--set", "checkpoint_interval=20", "--no-progress"]
 BELIEF = ["--set", "model.belief.num_particles=2", "--set", "model.belief.num_mgf_features=4"]
 TINY = SIZES + BELIEF
 TRAIN = ["train", "--preset", "mountain-hike-l0"]
+RESUME_TO = TINY_RUN_STEPS + 20
+"""Where the resumes of copies of the shared tiny run (tests/conftest.py) train to: two more updates."""
 
 
 def run_cli(*args) -> int:
     return main([str(a) for a in args])
-
-
-def tree(root: Path) -> dict[str, str]:
-    """Checksums of every file (and the target of every link) under ``root``, by relative path."""
-    out = {}
-    for path in sorted(Path(root).rglob("*")):
-        rel = str(path.relative_to(root))
-        if path.is_symlink():
-            out[rel] = "-> " + os.readlink(path)
-        elif path.is_file():
-            out[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
-        else:
-            out[rel] = "dir"
-    return out
 
 
 def one_line(capsys) -> str:
@@ -70,17 +59,12 @@ def workspace(tmp_path, monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def finished_run(tmp_path_factory):
-    """A finished dpfrl run (40 steps) and a finished gru run, copied by the cases that need one."""
-    root = tmp_path_factory.mktemp("runs")
-    assert run_cli(*TRAIN, "--total-steps", 40, *TINY, "--run-dir", root / "dpfrl") == 0
-    assert run_cli(*TRAIN, "--model", "gru", "--total-steps", 40, *SIZES, "--run-dir", root / "gru") == 0
-    return root
-
-
-def copy_run(finished_run: Path, dest: Path, kind: str = "dpfrl") -> Path:
-    shutil.copytree(finished_run / kind, dest, symlinks=True)
-    return dest
+def gru_run(tmp_path_factory):
+    """A finished gru run (40 steps), beside the session's finished dpfrl run (``tiny_run``, tests/conftest.py); the
+    cases that change a run work on a copy (``copy_run``)."""
+    run = tmp_path_factory.mktemp("runs") / "gru"
+    assert run_cli(*TRAIN, "--model", "gru", "--total-steps", 40, *SIZES, "--run-dir", run) == 0
+    return run
 
 
 # ----------------------------------------------------------------------------- bad values: exit 2, nothing written
@@ -157,18 +141,18 @@ def test_bad_cli_number_exits_2(workspace, capsys, args, needle):
     assert tree(workspace) == before
 
 
-def test_bad_eval_episodes_exits_2(finished_run, capsys):
-    before = tree(finished_run)
-    assert run_cli("eval", finished_run / "dpfrl", "--episodes", 0) == 2
+def test_bad_eval_episodes_exits_2(tiny_run, capsys):
+    before = tree(tiny_run)
+    assert run_cli("eval", tiny_run, "--episodes", 0) == 2
     assert "--episodes" in one_line(capsys)
-    assert tree(finished_run) == before
+    assert tree(tiny_run) == before
 
 
-def test_eval_json_through_a_dangling_link_is_refused(finished_run, tmp_path, capsys):
+def test_eval_json_through_a_dangling_link_is_refused(tiny_run, tmp_path, capsys):
     out = tmp_path / "eval.json"
     out.symlink_to(tmp_path / "elsewhere.json")
     before = tree(tmp_path)
-    assert run_cli("eval", finished_run / "dpfrl", "--episodes", 1, "--json", out) == 2
+    assert run_cli("eval", tiny_run, "--episodes", 1, "--json", out) == 2
     assert "exists" in one_line(capsys)
     assert tree(tmp_path) == before and not (tmp_path / "elsewhere.json").exists()
 
@@ -215,8 +199,8 @@ def test_home_directory_is_never_a_run(workspace, capsys, monkeypatch, tmp_path)
     assert tree(home) == before
 
 
-def test_overwrite_replaces_a_run_and_demo_refuses_an_existing_run(finished_run, tmp_path, capsys):
-    run = copy_run(finished_run, tmp_path / "run")
+def test_overwrite_replaces_a_run_and_demo_refuses_an_existing_run(tiny_run, tmp_path, capsys):
+    run = copy_run(tiny_run, tmp_path / "run")
     before = tree(run)
     assert run_cli("demo", "--run-dir", run) == 2  # an existing run, no --overwrite
     assert "exists" in one_line(capsys)
@@ -228,12 +212,12 @@ def test_overwrite_replaces_a_run_and_demo_refuses_an_existing_run(finished_run,
 
 
 # ----------------------------------------------------------------------------- links
-def test_symlinked_run_directory_is_refused(finished_run, tmp_path, capsys):
-    real = copy_run(finished_run, tmp_path / "real")
+def test_symlinked_run_directory_is_refused(tiny_run, tmp_path, capsys):
+    real = copy_run(tiny_run, tmp_path / "real")
     link = tmp_path / "link"
     link.symlink_to(real, target_is_directory=True)
     before = tree(tmp_path)
-    assert run_cli("train", "--resume", link, "--total-steps", 60, "--no-progress") == 2
+    assert run_cli("train", "--resume", link, "--total-steps", RESUME_TO, "--no-progress") == 2
     assert "symbolic link" in one_line(capsys)
     assert run_cli(*TRAIN, *TINY, "--run-dir", link, "--overwrite") == 2
     assert "symbolic link" in one_line(capsys)
@@ -241,13 +225,13 @@ def test_symlinked_run_directory_is_refused(finished_run, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("name", ["config.json", "metrics.jsonl", "summary.json", "checkpoints/last.pt"])
-def test_resume_through_a_symlinked_file_is_refused(finished_run, tmp_path, capsys, name):
-    run = copy_run(finished_run, tmp_path / "run")
+def test_resume_through_a_symlinked_file_is_refused(tiny_run, tmp_path, capsys, name):
+    run = copy_run(tiny_run, tmp_path / "run")
     target = tmp_path / "precious"
     shutil.move(run / name, target)
     (run / name).symlink_to(target)
     before = tree(tmp_path)
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress") == 2
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress") == 2
     assert "symbolic link" in one_line(capsys)
     assert tree(tmp_path) == before
 
@@ -265,44 +249,44 @@ def test_metrics_append_refuses_a_symlink(tmp_path):
 
 
 # ----------------------------------------------------------------------------- resume
-def test_resume_refuses_a_broken_config_json(finished_run, tmp_path, capsys):
-    run = copy_run(finished_run, tmp_path / "run")
+def test_resume_refuses_a_broken_config_json(tiny_run, tmp_path, capsys):
+    run = copy_run(tiny_run, tmp_path / "run")
     (run / "config.json").write_text((run / "config.json").read_text()[:-20])
     before = tree(run)
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress") == 2
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress") == 2
     assert "config.json: cannot parse" in one_line(capsys)
     assert tree(run) == before
 
 
-def test_resume_refuses_a_missing_config_json(finished_run, tmp_path, capsys):
-    run = copy_run(finished_run, tmp_path / "run")
+def test_resume_refuses_a_missing_config_json(tiny_run, tmp_path, capsys):
+    run = copy_run(tiny_run, tmp_path / "run")
     (run / "config.json").unlink()
     before = tree(run)
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress") == 2
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress") == 2
     assert "no config.json" in one_line(capsys)
     assert tree(run) == before
 
 
-def test_resume_refuses_a_checkpoint_of_another_model(finished_run, tmp_path, capsys):
-    run = copy_run(finished_run, tmp_path / "run")
-    shutil.copy(finished_run / "gru" / "checkpoints" / "last.pt", run / "checkpoints" / "last.pt")
+def test_resume_refuses_a_checkpoint_of_another_model(tiny_run, gru_run, tmp_path, capsys):
+    run = copy_run(tiny_run, tmp_path / "run")
+    shutil.copy(gru_run / "checkpoints" / "last.pt", run / "checkpoints" / "last.pt")
     before = tree(run)
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress") == 2
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress") == 2
     line = one_line(capsys)
     assert "gru checkpoint" in line and "config.json" in line
     assert tree(run) == before
 
 
-def test_resume_keeps_config_json_bytes_and_rewrites_only_total_steps(finished_run, tmp_path):
-    run = copy_run(finished_run, tmp_path / "run")
+def test_resume_keeps_config_json_bytes_and_rewrites_only_total_steps(tiny_run, tmp_path):
+    run = copy_run(tiny_run, tmp_path / "run")
     original = (run / "config.json").read_text()
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress") == 0
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress") == 0
     changed = [(a, b) for a, b in zip(original.splitlines(), (run / "config.json").read_text().splitlines(), strict=True)
                if a != b]
-    assert changed == [('  "total_steps": 40,', '  "total_steps": 60,')]
+    assert changed == [(f'  "total_steps": {TINY_RUN_STEPS},', f'  "total_steps": {RESUME_TO},')]
     # an interrupted run resumed without flags keeps config.json byte for byte
-    run2 = copy_run(finished_run, tmp_path / "run2")
-    text = (run2 / "config.json").read_text().replace('"total_steps": 40', '"total_steps": 100')
+    run2 = copy_run(tiny_run, tmp_path / "run2")
+    text = (run2 / "config.json").read_text().replace(f'"total_steps": {TINY_RUN_STEPS}', f'"total_steps": {TINY_RUN_STEPS + 60}')
     (run2 / "config.json").write_text(text)  # as a resume with a raised budget leaves it when stopped
     assert run_cli("train", "--resume", run2, "--no-progress") == 0
     assert (run2 / "config.json").read_text() == text
@@ -334,23 +318,24 @@ CHECKPOINTS = [  # name, edit, what eval says, what resume says
 
 @pytest.mark.parametrize("edit,eval_says,resume_says", [c[1:] for c in CHECKPOINTS], ids=[c[0] for c in CHECKPOINTS])
 @pytest.mark.parametrize("command", ["eval", "resume"])
-def test_inconsistent_checkpoint_is_one_line_naming_the_file(finished_run, tmp_path, capsys, command, edit, eval_says,
+def test_inconsistent_checkpoint_is_one_line_naming_the_file(tiny_run, tmp_path, capsys, command, edit, eval_says,
                                                              resume_says):
-    run = copy_run(finished_run, tmp_path / "run")
+    run = copy_run(tiny_run, tmp_path / "run")
     _edit_checkpoint(run / "checkpoints" / "last.pt", edit)
     before = tree(run)
-    args = ["eval", run, "--episodes", 1] if command == "eval" else ["train", "--resume", run, "--total-steps", 60, "--no-progress"]
+    resume = ["train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress"]
+    args = ["eval", run, "--episodes", 1] if command == "eval" else resume
     assert run_cli(*args) == 2
     line = one_line(capsys)
     assert (eval_says if command == "eval" else resume_says) in line and "last.pt" in line, line
     assert tree(run) == before
 
 
-def test_resume_refuses_a_checkpoint_without_optimizer_state(finished_run, tmp_path, capsys):
-    run = copy_run(finished_run, tmp_path / "run")
+def test_resume_refuses_a_checkpoint_without_optimizer_state(tiny_run, tmp_path, capsys):
+    run = copy_run(tiny_run, tmp_path / "run")
     _edit_checkpoint(run / "checkpoints" / "last.pt", lambda d: d.pop("optimizer"))
     before = tree(run)
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress") == 2
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress") == 2
     line = one_line(capsys)
     assert "last.pt" in line and "optimizer" in line
     assert tree(run) == before
@@ -597,7 +582,7 @@ def _drop_partial_tail(path: Path) -> None:
 
 
 METRICS_DAMAGE = [  # name, damage, what the refusal says
-    ("partial last line", _drop_partial_tail, "line 2 is incomplete"),
+    ("partial last line", _drop_partial_tail, f"line {TINY_RUN_STEPS // 20} is incomplete"),
     ("first line removed", lambda p: p.write_text("".join(p.read_text().splitlines(keepends=True)[1:])), "lines missing"),
     ("line repeated", lambda p: p.write_text(p.read_text().splitlines(keepends=True)[0] * 2), "does not follow"),
     ("emptied", lambda p: p.write_text(""), "holds 0 lines"),
@@ -607,22 +592,22 @@ METRICS_DAMAGE = [  # name, damage, what the refusal says
 
 
 @pytest.mark.parametrize("damage,says", [c[1:] for c in METRICS_DAMAGE], ids=[c[0] for c in METRICS_DAMAGE])
-def test_damaged_metrics_refuse_resume_and_repair_metrics_cuts_them_back(finished_run, tmp_path, capsys, damage, says):
-    run = copy_run(finished_run, tmp_path / "run")
+def test_damaged_metrics_refuse_resume_and_repair_metrics_cuts_them_back(tiny_run, tmp_path, capsys, damage, says):
+    run = copy_run(tiny_run, tmp_path / "run")
     metrics = run / "metrics.jsonl"
     damage(metrics)
     before = tree(run)
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress") == 2
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress") == 2
     line = one_line(capsys)
     assert says in line and "metrics.jsonl" in line and f"--resume {run} --repair-metrics" in line, line
     assert tree(run) == before  # nothing written
     damaged = metrics.read_text() if metrics.exists() else None
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress", "--repair-metrics") == 0
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress", "--repair-metrics") == 0
     capsys.readouterr()
     if damaged is not None:
         assert (run / "metrics.jsonl.bak").read_text() == damaged  # the damaged file is kept
     steps = [json.loads(line)["step"] for line in metrics.read_text().splitlines()]
-    assert steps == sorted(set(steps)) and steps[-1] == 60
+    assert steps == sorted(set(steps)) and steps[-1] == RESUME_TO
 
 
 def test_repair_metrics_without_resume_is_refused(workspace, capsys):
@@ -652,22 +637,22 @@ RESUME_STATE = [  # name, edit, what the refusal says
 
 
 @pytest.mark.parametrize("edit,says", [c[1:] for c in RESUME_STATE], ids=[c[0] for c in RESUME_STATE])
-def test_a_checkpoint_is_validated_whole_before_resuming(finished_run, tmp_path, capsys, edit, says):
-    run = copy_run(finished_run, tmp_path / "run")
+def test_a_checkpoint_is_validated_whole_before_resuming(tiny_run, tmp_path, capsys, edit, says):
+    run = copy_run(tiny_run, tmp_path / "run")
     _edit_checkpoint(run / "checkpoints" / "last.pt", edit)
     before = tree(run)
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress") == 2
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress") == 2
     line = one_line(capsys)
     assert says in line and "last.pt" in line and "finite parameters" not in line, line
     assert tree(run) == before
 
 
-def test_resume_removes_the_temporary_files_of_killed_writes(finished_run, tmp_path):
-    run = copy_run(finished_run, tmp_path / "run")
+def test_resume_removes_the_temporary_files_of_killed_writes(tiny_run, tmp_path):
+    run = copy_run(tiny_run, tmp_path / "run")
     stale = [run / "checkpoints" / ".last.pt.k1ll3d.tmp", run / ".summary.json.x7.tmp"]
     for path in stale:
         path.write_bytes(b"\0" * 1000)
-    assert run_cli("train", "--resume", run, "--total-steps", 60, "--no-progress") == 0
+    assert run_cli("train", "--resume", run, "--total-steps", RESUME_TO, "--no-progress") == 0
     assert not any(path.exists() for path in stale)
     assert not list(run.rglob("*.tmp"))
 
@@ -698,11 +683,11 @@ def test_interrupt_in_the_first_seconds_exits_3_without_a_traceback(workspace, m
     assert tree(workspace) == before
 
 
-def test_interrupt_during_eval_exits_3_without_a_traceback(finished_run, tmp_path, monkeypatch, capsys):
+def test_interrupt_during_eval_exits_3_without_a_traceback(tiny_run, tmp_path, monkeypatch, capsys):
     import dpfrl.training.evaluation as evaluation
 
     monkeypatch.setattr(evaluation, "evaluate", _interrupt)
-    assert run_cli("eval", finished_run / "dpfrl", "--episodes", 2, "--json", tmp_path / "eval.json") == 3
+    assert run_cli("eval", tiny_run, "--episodes", 2, "--json", tmp_path / "eval.json") == 3
     assert "dpfrl eval: interrupted; nothing was written" in one_line(capsys)
     assert not (tmp_path / "eval.json").exists()
 
@@ -818,17 +803,17 @@ def test_demo_honours_total_steps(workspace, monkeypatch):
     assert seen == {"total_steps": 8000}
 
 
-def test_eval_seed_out_of_range_is_one_line(finished_run, capsys):
-    assert run_cli("eval", finished_run / "dpfrl", "--episodes", 1, "--seed", 2**40) == 2
+def test_eval_seed_out_of_range_is_one_line(tiny_run, capsys):
+    assert run_cli("eval", tiny_run, "--episodes", 1, "--seed", 2**40) == 2
     assert "--seed: expected an integer in [0, 4294967295]" in one_line(capsys)
 
 
 # ----------------------------------------------------------------------------- a strict Python API
 @pytest.fixture(scope="module")
-def policies(finished_run):
+def policies(tiny_run, gru_run):
     import dpfrl
 
-    return dpfrl.load(finished_run / "dpfrl").policy, dpfrl.load(finished_run / "gru").policy
+    return dpfrl.load(tiny_run).policy, dpfrl.load(gru_run).policy
 
 
 BAD_OBSERVATIONS = [
@@ -865,11 +850,11 @@ def test_predict_refuses_a_state_of_another_model_batch_or_form(policies):
     gru_policy.predict(obs, state=state)  # its own state for the same batch is accepted
 
 
-def test_load_refuses_an_unknown_device_in_one_line(finished_run):
+def test_load_refuses_an_unknown_device_in_one_line(tiny_run):
     import dpfrl
     from dpfrl.errors import ConfigError
 
     for device in ("tpu", "cuda:x", 3):
         with pytest.raises(ConfigError, match="device") as info:
-            dpfrl.load(finished_run / "dpfrl", device=device)
+            dpfrl.load(tiny_run, device=device)
         assert "\n" not in str(info.value)
