@@ -14,12 +14,14 @@ from tests.helpers import TINY_CLI, TINY_RUN_STEPS, tree_digest
 def tiny_run(tmp_path_factory) -> Iterator[Path]:
     """The run directory of a finished tiny DPFRL run on Mountain Hike, trained once per session by
     ``dpfrl train --preset mountain-hike-l0`` (:data:`~tests.helpers.TINY_RUN_STEPS` steps on two envs, logs and
-    checkpoints every 20 steps). Read-only: a test that changes a run works on a copy
-    (:func:`~tests.helpers.copy_run`); at the end of the session the run must be byte for byte as trained."""
+    checkpoints every 20 steps, one torch thread as the suite's other tiny runs). Read-only: a test that changes a
+    run works on a copy (:func:`~tests.helpers.copy_run`); at the end of the session the run must be byte for byte
+    as trained."""
     from dpfrl.experiments.cli import main
 
     run = tmp_path_factory.mktemp("shared") / "tiny-dpfrl"
-    args = ["train", "--preset", "mountain-hike-l0", "--total-steps", str(TINY_RUN_STEPS), *TINY_CLI, "--run-dir", str(run)]
+    args = ["train", "--preset", "mountain-hike-l0", "--total-steps", str(TINY_RUN_STEPS), *TINY_CLI,
+            "--set", "torch_threads=1", "--run-dir", str(run)]
     assert main(args) == 0
     trained = tree_digest(run)
     yield run

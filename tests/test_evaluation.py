@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import imageio.v2 as iio2
@@ -63,9 +64,16 @@ def test_evaluate_is_reproducible_and_seed_dependent(policy):
     assert d["returns"] != a["returns"]
 
 
+def _short_episodes(config, max_steps: int = 8):
+    """``config`` with Mountain Hike episodes of ``max_steps`` steps (cheap to play)."""
+    return dataclasses.replace(config, env=dataclasses.replace(config.env, options={**config.env.options,
+                                                                                    "max_steps": max_steps}))
+
+
 def test_evaluate_scores_the_first_episodes_the_acting_loop_finishes(policy):
     """The returns are the first episodes an EnvLoop with the same seeds ends, read straight from the env's info."""
     model, config, _ = policy
+    config = _short_episodes(config)
     result = evaluate(model, config, episodes=5, seed=21, deterministic=False, num_envs=3)
     env = make_vec_env(config.env.name, config.env.options, 3, 21)
     loop = EnvLoop(model, env, torch.Generator().manual_seed(21), torch.device("cpu"), deterministic=False)
@@ -75,7 +83,7 @@ def test_evaluate_scores_the_first_episodes_the_acting_loop_finishes(policy):
         info = loop.step().info
         returns += [float(r) for r, done in zip(info["episode_return"], info["episode_done"], strict=True) if done]
     env.close()
-    assert result["returns"] == returns[:5]
+    assert result["returns"] == returns[:5] and len(set(returns)) == len(returns)
 
 
 def test_visualize_plays_evaluations_first_episode(policy):
@@ -83,12 +91,13 @@ def test_visualize_plays_evaluations_first_episode(policy):
     from dpfrl.experiments.visualize import record_episode
 
     model, config, _ = policy
+    config = _short_episodes(config)
     episode = record_episode(model, config, seed=12345, max_steps=200)
     assert evaluate(model, config, episodes=1, num_envs=1)["returns"] == [episode.episode_return]
     with EvaluationLoop(model, config, 1, 12345, torch.device("cpu"), frames=True) as run:
         while not run.recorder.finished:
             run.step()
-    assert len(episode.frames) == len(episode.ess) == 75 and len(run.recorder.frames) == 76  # + the reset frame
+    assert len(episode.frames) == len(episode.ess) == 8 and len(run.recorder.frames) == 9  # + the reset frame
     for mine, theirs in zip(episode.frames, run.recorder.frames, strict=False):
         np.testing.assert_array_equal(mine, theirs)
 
