@@ -171,9 +171,9 @@ def run_recurrent_ppo(env_id: str, seed: int, total_steps: int, eval_episodes: i
 
 
 def run_ours(env_id: str, model: str, seed: int, total_steps: int, eval_episodes: int = 20, threads: int = 1,
-             overrides: dict[str, Any] | None = None) -> dict:
-    """Train one of our models with the ``generic`` preset (plus ``overrides``, ``{"algo.gamma": 0.98}``) and
-    evaluate it like the peer (fresh beliefs)."""
+             overrides: dict[str, Any] | None = None, preset: str | None = None) -> dict:
+    """Train one of our models with ``preset`` (None: the env's default) plus ``overrides``
+    (``{"algo.gamma": 0.98}``) and evaluate it like the peer (fresh beliefs)."""
     import tempfile
 
     import dpfrl
@@ -181,7 +181,7 @@ def run_ours(env_id: str, model: str, seed: int, total_steps: int, eval_episodes
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         run = dpfrl.train(env_id, model=model, total_steps=total_steps, seed=seed, run_dir=Path(tmp) / "run",
-                          torch_threads=threads, eval_episodes=0,
+                          torch_threads=threads, eval_episodes=0, preset=preset,
                           **{key.replace(".", "__"): value for key, value in (overrides or {}).items()})
         train_seconds = time.perf_counter() - start
         start = time.perf_counter()
@@ -214,6 +214,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--models", default="recurrent-ppo,gru,dpfrl",
                         help="comma-separated: recurrent-ppo (the peer) and any of our models (the env's default preset)")
     parser.add_argument("--json", default=None, help="write all runs here (must not exist)")
+    parser.add_argument("--preset", default=None, help="our models' preset (default: the env's, from its action space)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="a preset override for our models (VALUE in JSON), e.g. algo.gamma=0.98")
     return parser.parse_args(argv)
@@ -226,7 +227,8 @@ def default_preset_of(env_id: str) -> str:
     return spec_preset(RunSpec(None, None, None, env=env_id))
 
 
-def parse_overrides(flags: list[str], models: list[str], env_id: str = "CartPoleNoVel-v1") -> dict[str, Any]:
+def parse_overrides(flags: list[str], models: list[str], env_id: str = "CartPoleNoVel-v1",
+                    preset: str | None = None) -> dict[str, Any]:
     """``["algo.gamma=0.98"]`` -> ``{"algo.gamma": 0.98}``: applied to the default preset of ``env_id`` for each of
     our ``models`` as ``dpfrl train --set`` applies them, and read back typed; raises ValueError with one line
     naming the flag."""
@@ -237,7 +239,7 @@ def parse_overrides(flags: list[str], models: list[str], env_id: str = "CartPole
     data: dict[str, Any] = {}
     for model in [m for m in models if m != "recurrent-ppo"] or ["gru"]:
         try:
-            data = apply_overrides(resolve(default_preset_of(env_id), model), flags).to_dict()
+            data = apply_overrides(resolve(preset or default_preset_of(env_id), model), flags).to_dict()
         except (ConfigError, ValueError) as exc:
             raise ValueError(f"--set: {exc}") from None
     out: dict[str, Any] = {}
@@ -266,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     models = [m for m in args.models.split(",") if m.strip()]
     try:
-        overrides = parse_overrides(args.overrides, models, args.env)
+        overrides = parse_overrides(args.overrides, models, args.env, args.preset)
     except ValueError as exc:
         print(f"peer_pomdp: {exc}", file=sys.stderr)
         return 2
@@ -283,10 +285,11 @@ def main(argv: list[str] | None = None) -> int:
             if model == "recurrent-ppo":
                 runs.append({"model": model, **run_recurrent_ppo(args.env, seed, steps, args.eval_episodes, args.threads)})
             else:
-                runs.append(run_ours(args.env, model, seed, steps, args.eval_episodes, args.threads, overrides))
+                runs.append(run_ours(args.env, model, seed, steps, args.eval_episodes, args.threads, overrides, args.preset))
             print(json.dumps({k: v for k, v in runs[-1].items() if k != "eval_returns"}), flush=True)
     summary = {"env": args.env, "peer": "sb3_contrib.RecurrentPPO, rl-baselines3-zoo ppo_lstm hyperparameters",
-               "ours": f"dpfrl {default_preset_of(args.env)} preset", "overrides": overrides, "requested_steps": steps, "seeds": seeds,
+               "ours": f"dpfrl {args.preset or default_preset_of(args.env)} preset", "overrides": overrides,
+               "requested_steps": steps, "seeds": seeds,
                "eval_episodes": args.eval_episodes,
                "threads": args.threads, "by_model": _by_model(runs), "runs": runs}
     print(json.dumps(summary["by_model"]), flush=True)
