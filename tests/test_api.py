@@ -119,7 +119,7 @@ def test_existing_run_dir_is_refused(tmp_path):
 
 # ----------------------------------------------------------------------------- wrappers from the config
 def test_wrappers_from_config_and_overrides(tmp_path):
-    config = apply_overrides(resolve("generic", "gru"), ['env.wrappers=[{"name": "flicker", "p": 1.0}]'])
+    config = apply_overrides(resolve("generic", "gru"), {"env.wrappers": [{"name": "flicker", "p": 1.0}]})
     assert config.env.wrappers == ({"name": "flicker", "p": 1.0},)
     env = make_vec_env(config.env.name, config.env.options, 3, 0, config.env.wrappers)
     obs, _ = env.reset(seed=0)
@@ -128,9 +128,9 @@ def test_wrappers_from_config_and_overrides(tmp_path):
     assert np.all(obs == 0)
     env.close()
     with pytest.raises(ConfigError, match=r"env.wrappers\[0\].*missing option"):
-        apply_overrides(config, ['env.wrappers=[{"name": "flicker"}]'])
+        apply_overrides(config, {"env.wrappers": [{"name": "flicker"}]})
     with pytest.raises(ConfigError, match="natively vectorised"):
-        apply_overrides(resolve("cue-memory"), ['env.wrappers=[{"name": "flicker", "p": 0.5}]'])
+        apply_overrides(resolve("cue-memory"), {"env.wrappers": [{"name": "flicker", "p": 0.5}]})
     run = dpfrl.train("CartPoleNoVel-v1", model="gru", total_steps=256, run_dir=tmp_path / "run",
                       env__wrappers=[{"name": "gaussian_noise", "std": 0.1}, {"name": "flicker", "p": 0.5}], **TINY)
     assert [w["name"] for w in run.config.env.wrappers] == ["gaussian_noise", "flicker"]
@@ -286,7 +286,7 @@ def test_api_trains_cue_memory_to_its_threshold(tmp_path):
 
 # ----------------------------------------------------------------------------- normaliser, schedule, POPGym
 def test_observation_normaliser_and_linear_lr(tmp_path):
-    config = apply_overrides(resolve("generic", "gru"), ["total_steps=512", "torch_threads=1", "eval_episodes=0"])
+    config = apply_overrides(resolve("generic", "gru"), {"total_steps": 512, "torch_threads": 1, "eval_episodes": 0})
     trainer = Trainer(config, tmp_path / "run", progress=False)
     norm = trainer.model.obs_norm
     assert norm is not None
@@ -305,8 +305,8 @@ def test_observation_normaliser_and_linear_lr(tmp_path):
 
 @pytest.mark.parametrize("schedule,factors", [("constant", [1.0, 1.0]), ("linear", [1.0, 0.5])])
 def test_clip_schedule(tmp_path, schedule, factors):
-    config = apply_overrides(resolve("generic", "gru"), ["total_steps=512", "torch_threads=1", "eval_episodes=0",
-                                                         f"algo.clip_schedule={schedule}"])
+    config = apply_overrides(resolve("generic", "gru"), {"total_steps": 512, "torch_threads": 1, "eval_episodes": 0,
+                                                         "algo.clip_schedule": schedule})
     trainer = Trainer(config, tmp_path / "run", progress=False)
     update, seen = trainer.algorithm.update, []
 

@@ -18,9 +18,9 @@ from dpfrl.training.config import apply_overrides
 from dpfrl.training.evaluation import evaluate
 from dpfrl.training.trainer import Trainer
 
-TINY = ["model.hidden_size=16", "model.action_encoding=8", "model.belief.num_particles=4",
-        "model.belief.num_mgf_features=8", "algo.num_envs=4", "total_steps=160", "log_interval=80",
-        "checkpoint_interval=160", "torch_threads=1", "env.options.num_threads=1"]
+TINY = {"model.hidden_size": 16, "model.action_encoding": 8, "model.belief.num_particles": 4,
+        "model.belief.num_mgf_features": 8, "algo.num_envs": 4, "total_steps": 160, "log_interval": 80,
+        "checkpoint_interval": 160, "torch_threads": 1, "env.options.num_threads": 1}
 
 
 def _one_line(err, *parts):
@@ -130,7 +130,7 @@ def test_flickering_pong_training_smoke(pong_run):
 
 
 def test_natural_flickering_pong_training_smoke_with_validation_envs(tmp_path):
-    config = apply_overrides(get_preset("natural-flickering-atari-Pong"), [*TINY, "env.validation_envs=2"])
+    config = apply_overrides(get_preset("natural-flickering-atari-Pong"), {**TINY, "env.validation_envs": 2})
     trainer = Trainer(config, tmp_path / "run", progress=False)
     assert "validation" in trainer.validation.env.background.source
     assert "train" in trainer.env.background.source

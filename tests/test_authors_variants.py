@@ -1,7 +1,6 @@
 """The authors' code's variants (docs/equations.md "The authors' code's variants"): each option, its default
 and its validation."""
 
-import json
 import math
 
 import numpy as np
@@ -101,7 +100,7 @@ def test_time_limit_option_reaches_a2c_and_ppo(monkeypatch):
         real = getattr(module, name)
         monkeypatch.setattr(module, name, lambda *a, _real=real, **k: seen.append(a[-1]) or _real(*a, **k))
     for algo in ("a2c", "ppo"):
-        config = apply_overrides(tiny_config(algo=algo), ["algo.time_limit=terminal"])
+        config = apply_overrides(tiny_config(algo=algo), {"algo.time_limit": "terminal"})
         trainer = Trainer(config, "/nonexistent", progress=False)
         trainer.update(trainer.collect())
     assert seen == ["terminal", "terminal"]
@@ -120,7 +119,7 @@ def _bn_config(mode, **kw):
     from helpers import tiny_config
 
     config = tiny_config(**kw)
-    return apply_overrides(config, [f"model.encoder_batchnorm={mode}"])
+    return apply_overrides(config, {"model.encoder_batchnorm": mode})
 
 
 def test_standard_batchnorm_equals_torch_batchnorm_in_train_and_eval():
@@ -229,7 +228,7 @@ def test_bad_encoder_batchnorm_and_init_are_one_line_config_errors():
 
     for key, value, allowed in (("encoder_batchnorm", "batch", "none, standard, train"), ("init", "xavier", "pytorch, authors")):
         with pytest.raises(ConfigError, match=f"model.{key}: expected one of {allowed}, got '{value}'") as err:
-            apply_overrides(tiny_config(), [f"model.{key}={value}"])
+            apply_overrides(tiny_config(), {f"model.{key}": value})
         assert "\n" not in str(err.value)
 
 
@@ -336,13 +335,14 @@ def _resolve_with(preset, model, overrides):
 
 
 @pytest.mark.parametrize(("model", "override", "reason"), [
-    ("gru", "model.belief.cell=pfgru-authors", "the belief options apply to the dpfrl models only"),
-    ("dvrl", "model.belief.cell=pfgru-authors", "the belief options apply to the dpfrl models only"),
-    ("dpfrl", "model.belief.activation=relu", "pfgru-authors has ReLU after its BatchNorm over particle slots"),
+    ("gru", {"model.belief.cell": "pfgru-authors"}, "the belief options apply to the dpfrl models only"),
+    ("dvrl", {"model.belief.cell": "pfgru-authors"}, "the belief options apply to the dpfrl models only"),
+    ("dpfrl", {"model.belief.activation": "relu"}, "pfgru-authors has ReLU after its BatchNorm over particle slots"),
 ])
 def test_options_the_model_does_not_use_are_errors(model, override, reason):
     with pytest.raises(ConfigError, match=reason) as err:
-        _resolve_with("mountain-hike-l0-authors" if "activation" in override else "mountain-hike-l0", model, [override])
+        _resolve_with("mountain-hike-l0-authors" if "model.belief.activation" in override else "mountain-hike-l0",
+                      model, override)
     assert "\n" not in str(err.value)
 
 
@@ -358,13 +358,13 @@ def test_authors_presets_switch_on_every_authors_choice_and_are_listed():
         assert (config.model.belief.cell, config.model.belief.min_std) == ("pfgru-authors", 0.0)
         assert config.algo.time_limit == "terminal"
         # everything else is the paper preset's
-        undo = [f"{key}={json.dumps(_get_default(paper, key))}" for key in AUTHORS_CODE if key != "env.options.noise_vector"]
+        undo = {key: _get_default(paper, key) for key in AUTHORS_CODE if key != "env.options.noise_vector"}
         again = apply_overrides(config, undo)
         assert again.model == paper.model and again.algo == paper.algo
     assert (paper.model.encoder_batchnorm, paper.model.init, paper.algo.time_limit) == ("none", "pytorch", "bootstrap")
     assert paper.model.belief.cell == "pfgru" and "noise_vector" not in paper.env.options
     # the baselines keep the authors' encoders and training choices, with their own cores
-    gru = _resolve_with("mountain-hike-l50-authors", "gru", [])
+    gru = _resolve_with("mountain-hike-l50-authors", "gru", {})
     assert gru.model.kind == "gru" and gru.model.encoder_batchnorm == "train" and gru.algo.time_limit == "terminal"
 
 
@@ -378,9 +378,9 @@ def _get_default(config, dotted):
 def test_authors_preset_trains_a_few_updates(tmp_path):
     from dpfrl.training.trainer import Trainer
 
-    config = apply_overrides(_resolve_with("mountain-hike-l100-authors", "dpfrl", []), [
-        "algo.num_envs=4", "model.hidden_size=16", "model.belief.num_particles=3", "model.belief.num_mgf_features=8",
-        "total_steps=40", "log_interval=20", "torch_threads=1"])
+    config = apply_overrides(_resolve_with("mountain-hike-l100-authors", "dpfrl", {}), {
+        "algo.num_envs": 4, "model.hidden_size": 16, "model.belief.num_particles": 3, "model.belief.num_mgf_features": 8,
+        "total_steps": 40, "log_interval": 20, "torch_threads": 1})
     trainer = Trainer(config, tmp_path, progress=False)
     for _ in range(2):
         terms = trainer.update(trainer.collect())

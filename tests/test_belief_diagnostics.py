@@ -81,7 +81,7 @@ def test_training_metrics_and_eval_report_the_diagnostics(tmp_path, kind):
 
     config = tiny_config(kind, total_steps=80, log_interval=40)
     if kind == "dvrl":
-        config = apply_overrides(config, ["model.dvrl.num_particles=3"])
+        config = apply_overrides(config, {"model.dvrl.num_particles": 3})
     trainer = Trainer(config, tmp_path / "run", progress=False)
     rollout = trainer.collect()
     if kind == "gru":

@@ -4,7 +4,7 @@ from dpfrl.experiments.bench import run_bench
 
 
 def test_bench_reports_all_figures():
-    result = run_bench("cue-memory", ["dpfrl", "gru"], 0.2, ["torch_threads=1"])
+    result = run_bench("cue-memory", ["dpfrl", "gru"], 0.2, {"torch_threads": 1})
     for kind in ("dpfrl", "gru"):
         r = result["results"][kind]
         for key in ("env_only_sps", "policy_only_sps", "end_to_end_sps"):
@@ -13,7 +13,7 @@ def test_bench_reports_all_figures():
 
 
 def test_bench_rounds_take_turns_and_add_up():
-    result = run_bench("cue-memory", ["gru"], 0.3, ["torch_threads=1"], rounds=3)
+    result = run_bench("cue-memory", ["gru"], 0.3, {"torch_threads": 1}, rounds=3)
     r = result["results"]["gru"]
     assert result["rounds"] == 3 and len(r["per_round"]) == 3
     for key in ("env_only_sps", "policy_only_sps", "end_to_end_sps"):
@@ -35,7 +35,7 @@ def test_bench_measures_precisions_side_by_side_and_profiles_the_update():
     from dpfrl.perf.precision import supported_precisions
 
     precisions = ["fp32", "bf16"] if "bf16" in supported_precisions(torch.device("cpu")) else ["fp32"]
-    result = run_bench("cue-memory", ["gru"], 0.2, ["torch_threads=1"], rounds=1, precisions=precisions, profile=True)
+    result = run_bench("cue-memory", ["gru"], 0.2, {"torch_threads": 1}, rounds=1, precisions=precisions, profile=True)
     assert set(result["results"]) == {f"gru@{p}" for p in precisions}
     for precision in precisions:
         r = result["results"][f"gru@{precision}"]
@@ -66,5 +66,5 @@ def test_policy_only_replays_in_the_trainers_precision(monkeypatch):
         seen.append(self.precision.name)
 
     monkeypatch.setattr(bench.Collector, "__init__", recording)
-    run_bench("cue-memory", ["gru"], 0.1, ["torch_threads=1", "precision=bf16"], rounds=1)
+    run_bench("cue-memory", ["gru"], 0.1, {"torch_threads": 1, "precision": "bf16"}, rounds=1)
     assert seen == ["bf16", "bf16"]  # the trainer's collector and the replay's

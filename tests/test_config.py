@@ -4,7 +4,7 @@ import pytest
 
 from dpfrl.errors import ConfigError
 from dpfrl.experiments.presets import get_preset, preset_names, resolve
-from dpfrl.training.config import TrainConfig, apply_overrides, config_from_dict
+from dpfrl.training.config import TrainConfig, apply_overrides, config_from_dict, parse_override_flags
 
 
 def test_presets_have_paper_settings():
@@ -21,9 +21,9 @@ def test_presets_have_paper_settings():
 
 
 def test_overrides_round_trip_and_types():
-    c = apply_overrides(get_preset("mountain-hike-l0"), ["algo.lr=3e-4", "model.belief.num_particles=10",
-                                                         "model.obs_hidden=[32, 32]", "env.options.noise_length=7",
-                                                         "model.belief.resample=false"])
+    c = apply_overrides(get_preset("mountain-hike-l0"), parse_override_flags([
+        "algo.lr=3e-4", "model.belief.num_particles=10", "model.obs_hidden=[32, 32]", "env.options.noise_length=7",
+        "model.belief.resample=false"]))
     assert c.algo.lr == 3e-4 and c.model.belief.num_particles == 10 and c.model.obs_hidden == (32, 32)
     assert c.env.options["noise_length"] == 7 and c.model.belief.resample is False
     assert config_from_dict(TrainConfig, c.to_dict()) == c
@@ -48,7 +48,44 @@ def test_overrides_round_trip_and_types():
 ])
 def test_bad_overrides(override, needle):
     with pytest.raises(ConfigError, match=needle):
-        apply_overrides(get_preset("mountain-hike-l0"), [override])
+        apply_overrides(get_preset("mountain-hike-l0"), parse_override_flags([override]))
+
+
+def test_typed_overrides_take_python_values_and_later_keys_win():
+    base = get_preset("mountain-hike-l0")
+    c = apply_overrides(base, {"algo.lr": 3e-4, "model.obs_hidden": [32, 32], "env.options": {"noise_length": 7},
+                               "env.options.obs_noise_std": 0.2})
+    assert c.algo.lr == 3e-4 and c.model.obs_hidden == (32, 32)
+    assert c.env.options == {"noise_length": 7, "obs_noise_std": 0.2}
+    assert c == apply_overrides(base, parse_override_flags(["algo.lr=3e-4", "model.obs_hidden=[32, 32]",
+                                                            'env.options={"noise_length": 7}',
+                                                            "env.options.obs_noise_std=0.2"]))
+    wrappers = [{"name": "flicker", "p": 0.5}]
+    c = apply_overrides(get_preset("generic"), {"env.wrappers": wrappers})
+    wrappers[0]["p"] = 0.9  # the config holds its own copy
+    assert c.env.wrappers == ({"name": "flicker", "p": 0.5},)
+    for bad, needle in (({"algo.nope": 1}, r"^unknown config key 'algo.nope'; see `dpfrl train --print-config`"),
+                        ({"model.belief.hidden_size": 8}, "^model.belief.hidden_size is set by model.hidden_size"),
+                        ({"algo.lr": "fast"}, r"^algo.lr: expected a number, got 'fast'$"),
+                        ({"algo.num_envs": 2.5}, r"^algo.num_envs: expected an integer, got 2.5$")):
+        with pytest.raises(ConfigError, match=needle) as err:
+            apply_overrides(base, bad)
+        assert "\n" not in str(err.value)
+
+
+def test_parse_override_flags_reads_json_then_booleans_then_text():
+    assert parse_override_flags(["algo.lr=3e-4", "model.obs_hidden=[32, 32]", 'env.options={"a": 1}',
+                                 "model.belief.resample=False", "algo.name=ppo", 'model.kind="gru"',
+                                 " seed =3", "device="]) == {
+        "algo.lr": 3e-4, "model.obs_hidden": [32, 32], "env.options": {"a": 1}, "model.belief.resample": False,
+        "algo.name": "ppo", "model.kind": "gru", "seed": 3, "device": ""}
+    # a key given again takes its later value and its later place, so the flags apply in turn
+    flags = parse_override_flags(['env.options.a=1', 'env.options={"b": 2}', "env.options.a=3"])
+    assert list(flags) == ["env.options", "env.options.a"] and flags["env.options.a"] == 3
+    c = apply_overrides(get_preset("mountain-hike-l0"), flags)
+    assert c.env.options == {"b": 2, "a": 3}
+    with pytest.raises(ConfigError, match=r"^override 'algo.lr': expected KEY=VALUE, e.g. algo.lr=3e-4$"):
+        parse_override_flags(["algo.lr"])
 
 
 def test_resolve_switches_model_and_algo():

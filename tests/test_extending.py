@@ -116,7 +116,7 @@ def parity_env():
 
 
 def test_a_registered_core_builds_resumes_and_trains(lstm_core, tmp_path) -> None:
-    config = apply_overrides(tiny_config("gru", total_steps=200), ['model.kind="my-lstm"'])
+    config = apply_overrides(tiny_config("gru", total_steps=200), {"model.kind": "my-lstm"})
     trainer = Trainer(config, tmp_path / "run", progress=False)
     assert isinstance(trainer.model.core, LSTMCore)
     before = [p.detach().clone() for p in trainer.model.core.parameters()]
@@ -131,13 +131,13 @@ def test_an_unregistered_kind_is_refused() -> None:
     from dpfrl.errors import ConfigError
 
     with pytest.raises(ConfigError, match="model.kind: expected one of"):
-        apply_overrides(tiny_config("gru"), ['model.kind="my-lstm"'])
+        apply_overrides(tiny_config("gru"), {"model.kind": "my-lstm"})
 
 
 def test_a_registered_env_family_trains_with_its_options(parity_env, tmp_path) -> None:
     env = make_vec_env("parity", {"length": 3}, 4, 0)
     assert isinstance(env, ParityVecEnv) and env.length == 3
-    config = apply_overrides(tiny_config("gru", total_steps=200), ['env.name="parity"', 'env.options={"length": 2}'])
+    config = apply_overrides(tiny_config("gru", total_steps=200), {"env.name": "parity", "env.options": {"length": 2}})
     summary = Trainer(config, tmp_path / "run", progress=False).train()
     assert summary["status"] == "finished" and summary["episodes"] > 0
 

@@ -8,6 +8,7 @@ import importlib.util
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -25,10 +26,10 @@ def fidelity():
     return module
 
 
-def _run(root: Path, name: str, model: str, seed: int, overrides: list[str], eval_mean: float | None,
+def _run(root: Path, name: str, model: str, seed: int, overrides: dict[str, Any], eval_mean: float | None,
          eval_std: float = 20.0, ess: float = 29.0) -> None:
-    config = apply_overrides(resolve("mountain-hike-l100", model), [f"seed={seed}", "total_steps=1000000",
-                                                                    *overrides])
+    config = apply_overrides(resolve("mountain-hike-l100", model), {"seed": seed, "total_steps": 1000000,
+                                                                    **overrides})
     path = root / name
     path.mkdir(parents=True)
     (path / "config.json").write_text(json.dumps(dataclasses.asdict(config)))
@@ -43,12 +44,12 @@ def _run(root: Path, name: str, model: str, seed: int, overrides: list[str], eva
 
 def test_rows_cells_and_standard_errors(tmp_path, fidelity):
     root = tmp_path / "runs"
-    _run(root, "a", "dpfrl", 0, [], -150.0, ess=26.0)
-    _run(root, "b", "dpfrl", 1, [], -250.0, ess=28.0)
-    _run(root, "c", "dpfrl", 0, ["algo.lr=2e-4"], -120.0)
-    _run(root, "d", "dvrl", 0, [], -130.0)  # DVRL's preset rate is 2e-4: not a varied option
-    _run(root, "e", "gru", 0, ['env.options.noise_vector="shared"'], None)  # still running
-    _run(root, "f", "gru", 1, ['env.options.noise_vector="shared"'], -100.0)  # finished at 1M, now being extended
+    _run(root, "a", "dpfrl", 0, {}, -150.0, ess=26.0)
+    _run(root, "b", "dpfrl", 1, {}, -250.0, ess=28.0)
+    _run(root, "c", "dpfrl", 0, {"algo.lr": 2e-4}, -120.0)
+    _run(root, "d", "dvrl", 0, {}, -130.0)  # DVRL's preset rate is 2e-4: not a varied option
+    _run(root, "e", "gru", 0, {"env.options.noise_vector": "shared"}, None)  # still running
+    _run(root, "f", "gru", 1, {"env.options.noise_vector": "shared"}, -100.0)  # finished at 1M, now being extended
     with open(root / "f" / "metrics.jsonl", "a") as handle:
         handle.write(json.dumps({"step": 1_100_000, "episode_return": -190.0}) + "\n")
     out = tmp_path / "out"
@@ -76,10 +77,10 @@ def test_rows_cells_and_standard_errors(tmp_path, fidelity):
 
 def test_previous_rows_are_kept_for_runs_that_are_gone(tmp_path, fidelity):
     first, second = tmp_path / "first", tmp_path / "second"
-    _run(first, "a", "dpfrl", 0, [], -150.0)
-    _run(first, "b", "dpfrl", 1, ["model.belief.fobs_hidden=64"], -110.0)
-    _run(second, "c", "dpfrl", 1, [], -250.0)
-    _run(second, "d", "dpfrl", 1, ["model.belief.fobs_hidden=64"], -90.0)  # the same cell and seed as b, again
+    _run(first, "a", "dpfrl", 0, {}, -150.0)
+    _run(first, "b", "dpfrl", 1, {"model.belief.fobs_hidden": 64}, -110.0)
+    _run(second, "c", "dpfrl", 1, {}, -250.0)
+    _run(second, "d", "dpfrl", 1, {"model.belief.fobs_hidden": 64}, -90.0)  # the same cell and seed as b, again
     earlier = tmp_path / "earlier"
     assert fidelity.main([str(first), str(earlier)]) == 0
     out = tmp_path / "out"
@@ -104,9 +105,9 @@ def test_curves_by_l_draw_one_panel_per_l_and_one_curve_per_model(tmp_path, fide
     root = tmp_path / "runs"
     for model in ("dpfrl", "gru"):
         for seed in (0, 1):
-            _run(root, f"{model}-{seed}", model, seed, ['algo.time_limit="terminal"'], -120.0)
-    _run(root, "l0", "dpfrl", 0, ['algo.time_limit="terminal"', "env.options.noise_length=0"], -90.0)
-    _run(root, "other", "dvrl", 0, [], -130.0)  # not the setting: left out
+            _run(root, f"{model}-{seed}", model, seed, {"algo.time_limit": "terminal"}, -120.0)
+    _run(root, "l0", "dpfrl", 0, {"algo.time_limit": "terminal", "env.options.noise_length": 0}, -90.0)
+    _run(root, "other", "dvrl", 0, {}, -130.0)  # not the setting: left out
     cells = fidelity.summarise([fidelity.read_run(p) for p in sorted(root.iterdir())])
     drawn = fidelity.plot_by_l(cells, "1M time_limit=terminal", tmp_path / "by-l.png")
     assert drawn == {0: ["dpfrl"], 100: ["dpfrl", "gru"]}

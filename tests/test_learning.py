@@ -8,7 +8,7 @@ from dpfrl.training.trainer import Trainer
 
 
 def train_cue(kind, tmp_path):
-    config = apply_overrides(resolve("cue-memory", kind), ["torch_threads=1"])
+    config = apply_overrides(resolve("cue-memory", kind), {"torch_threads": 1})
     return Trainer(config, tmp_path / kind, progress=False).train()
 
 

@@ -95,9 +95,9 @@ def test_an_option_the_model_does_not_use_is_a_one_line_error(tmp_path, capsys, 
 
 def test_alpha_without_resampling_is_an_error_only_when_set():
     base = resolve("mountain-hike-l0", "dpfrl")  # the preset's alpha is 0.9, not the default
-    check_options(base.model, apply_overrides(base, ["model.belief.resample=false"]).model)
+    check_options(base.model, apply_overrides(base, {"model.belief.resample": False}).model)
     with pytest.raises(ConfigError, match="alpha"):
-        check_options(base.model, apply_overrides(base, ["model.belief.resample=false", "model.belief.alpha=0.3"]).model)
+        check_options(base.model, apply_overrides(base, {"model.belief.resample": False, "model.belief.alpha": 0.3}).model)
 
 
 OPTIONS = {  # belief options: MGF activation, resampling, alpha, PF-LSTM
@@ -172,10 +172,10 @@ def small_config(name: str, env: str) -> TrainConfig:
     if env == "mountain-hike":
         config = tiny_config(total_steps=200, log_interval=100, checkpoint_interval=200)
     else:
-        config = apply_overrides(get_preset("flickering-atari-Pong"), [
-            "model.hidden_size=16", "model.action_encoding=8", "model.belief.num_particles=3",
-            "model.belief.num_mgf_features=8", "algo.num_envs=2", "total_steps=100", "log_interval=50",
-            "checkpoint_interval=100", "torch_threads=1", "env.options.num_threads=1"])
+        config = apply_overrides(get_preset("flickering-atari-Pong"), {
+            "model.hidden_size": 16, "model.action_encoding": 8, "model.belief.num_particles": 3,
+            "model.belief.num_mgf_features": 8, "algo.num_envs": 2, "total_steps": 100, "log_interval": 50,
+            "checkpoint_interval": 100, "torch_threads": 1, "env.options.num_threads": 1})
     return apply_model(config, name)
 
 

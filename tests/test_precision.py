@@ -49,7 +49,7 @@ def test_resolve_precision_rules():
 
 def test_unknown_precision_is_refused_at_the_config_layer():
     with pytest.raises(ConfigError, match=r"^precision: expected one of auto, fp32, bf16, fp16, tf32, got 'half'$"):
-        apply_overrides(TrainConfig(), ["precision=half"])
+        apply_overrides(TrainConfig(), {"precision": "half"})
 
 
 def test_fp16_on_cpu_is_refused_before_anything_is_written(tmp_path):

@@ -21,6 +21,7 @@ import pytest
 import torch
 
 from dpfrl.experiments.cli import main
+from dpfrl.training.config import parse_override_flags
 from dpfrl.training.trainer import Trainer
 from tests.helpers import TINY_RUN_STEPS, copy_run
 from tests.helpers import tree_digest as tree
@@ -162,7 +163,7 @@ def test_bench_api_refuses_nan_seconds():
     from dpfrl.experiments.bench import run_bench
 
     with pytest.raises(ConfigError, match="seconds"):
-        run_bench("cue-memory", ["gru"], float("nan"), [])
+        run_bench("cue-memory", ["gru"], float("nan"), {})
 
 
 # ----------------------------------------------------------------------------- what is not a run directory
@@ -490,7 +491,7 @@ def test_sweep_resumes_an_interrupted_trial(tmp_path, monkeypatch):
     from dpfrl.experiments.runspec import RunSpec, resolve_config
     from dpfrl.experiments.sweep import run_trial, trial_state
 
-    overrides = tuple(kv for kv in TINY if kv not in ("--set", "--no-progress"))
+    overrides = tuple(parse_override_flags(kv for kv in TINY if kv not in ("--set", "--no-progress")).items())
     config = resolve_config(RunSpec("mountain-hike-l0", total_steps=60, overrides=overrides))
     params = {"config": config.to_dict(), "run_dir": str(tmp_path / "trial"), "preset": "mountain-hike-l0", "name": "t"}
     monkeypatch.setattr(Trainer, "stop_after_updates", 2)

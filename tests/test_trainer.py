@@ -225,9 +225,9 @@ def test_pipelined_collection_equals_plain_collection(kind, tmp_path):
     pytest.importorskip("ale_py")
 
     def rollouts(groups):
-        config = apply_overrides(resolve("flickering-atari-Pong", kind), [
-            "algo.num_envs=4", "model.hidden_size=16", "torch_threads=1", "env.options.num_threads=1",
-            "env.options.flicker_prob=0.0", f"env.options.env_groups={groups}", "precision=\"fp32\""])
+        config = apply_overrides(resolve("flickering-atari-Pong", kind), {
+            "algo.num_envs": 4, "model.hidden_size": 16, "torch_threads": 1, "env.options.num_threads": 1,
+            "env.options.flicker_prob": 0.0, "env.options.env_groups": groups, "precision": "fp32"})
         trainer = Trainer(config, tmp_path / f"{kind}-{groups}", progress=False)
         assert trainer.collector.pipelined == (groups > 1)
         out = []

@@ -64,7 +64,7 @@ from dpfrl.experiments.run_dir import default_run_dir, env_label, read_json, rea
 from dpfrl.experiments.runspec import RunSpec, resolve_config, spec_preset
 from dpfrl.models.actor_critic import ActorCritic, PolicyState
 from dpfrl.training.checkpoint import checkpoint_config, find_checkpoint, load_checkpoint
-from dpfrl.training.config import TrainConfig, stored_config
+from dpfrl.training.config import TrainConfig, merge_overrides, stored_config
 from dpfrl.training.evaluation import DEFAULT_EVAL_SEED, evaluate, load_policy
 from dpfrl.training.trainer import resolve_device
 
@@ -296,7 +296,7 @@ def train(env: Any, model: str = "dpfrl", algo: str | None = None, total_steps: 
     """
     env_name, env_flags = _env_name(env)
     spec = RunSpec(preset, model, algo, seed, total_steps, env=env_name,
-                   overrides=tuple(env_flags + _override_flags(overrides)))
+                   overrides=tuple(merge_overrides(env_flags, _typed_overrides(overrides)).items()))
     config, preset = resolve_config(spec), spec_preset(spec)
     path = Path(run_dir) if run_dir is not None else default_run_dir(env_label(env_name), model, config)
     code = run_training(config, path, None, progress, preset, overwrite=overwrite)
@@ -308,7 +308,7 @@ def train(env: Any, model: str = "dpfrl", algo: str | None = None, total_steps: 
     return Run(config, path, summary, policy, preset)
 
 
-def _env_name(env: Any) -> tuple[str, list[str]]:
+def _env_name(env: Any) -> tuple[str, dict[str, Any]]:
     """``(env.name, extra overrides)`` for the ``env`` argument; checks it now (one-line EnvError)."""
     if isinstance(env, str):
         name = canonical_env_name(env)
@@ -316,21 +316,21 @@ def _env_name(env: Any) -> tuple[str, list[str]]:
             check_gym_id(name[4:])
         else:
             env_class(name)
-        return name, []
+        return name, {}
     if isinstance(env, gym.vector.VectorEnv):
         family = _family_of(env)
         if family is not None:
-            return family, [f"algo.num_envs={env.num_envs}"]
+            return family, {"algo.num_envs": env.num_envs}
         fns = getattr(env, "env_fns", None)
         if not fns:
             raise EnvError(f"env: a {type(env).__name__} cannot be rebuilt; pass a callable that returns one "
                            "gymnasium.Env, or a SyncVectorEnv/AsyncVectorEnv")
-        return f"gym:{register_callable(fns[0])}", [f"algo.num_envs={env.num_envs}"]
+        return f"gym:{register_callable(fns[0])}", {"algo.num_envs": env.num_envs}
     if isinstance(env, gym.Env):
         raise EnvError(f"env: got a {type(env).__name__} instance; pass a callable that returns one "
                        "(e.g. lambda: MyEnv()), since training builds num_envs copies")
     if callable(env):
-        return f"gym:{register_callable(env)}", []
+        return f"gym:{register_callable(env)}", {}
     raise EnvError(f"env: expected an env id, an env family ({', '.join(ENV_FAMILIES)}), a callable returning a "
                    f"gymnasium.Env or a gymnasium vector env, got {type(env).__name__}")
 
@@ -358,17 +358,18 @@ def register_callable(fn: Callable[..., gym.Env], env_id: str | None = None) -> 
     return env_id
 
 
-def _override_flags(overrides: dict[str, Any]) -> list[str]:
-    flags = []
+def _typed_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
+    """``train``'s ``**overrides`` with dotted keys (``algo__lr`` is ``algo.lr``); a value must be JSON data."""
+    out = {}
     for key, value in overrides.items():
         path = key.replace("__", ".")
         try:
-            text = json.dumps(value)
+            json.dumps(value)
         except (TypeError, ValueError):
             raise ConfigError(f"override {path}: expected a number, string, bool, list or dict, got "
                               f"{type(value).__name__}") from None
-        flags.append(f"{path}={text}")
-    return flags
+        out[path] = value
+    return out
 
 
 # ----------------------------------------------------------------------------- load

@@ -15,6 +15,7 @@ import os
 import platform
 import tempfile
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,7 @@ from dpfrl.checks import check_int, check_number
 from dpfrl.experiments.presets import resolve
 from dpfrl.perf.precision import native_bf16
 from dpfrl.training.collection import Collector
-from dpfrl.training.config import apply_overrides
+from dpfrl.training.config import apply_overrides, merge_overrides
 
 __all__ = ["run_bench"]
 
@@ -170,12 +171,12 @@ class _Breakdown:
 class _Variant:
     """One model at one precision: its trainer and its three measured phases."""
 
-    def __init__(self, preset: str, kind: str, precision: str | None, overrides: list[str], root: Path,
+    def __init__(self, preset: str, kind: str, precision: str | None, overrides: Mapping[str, Any], root: Path,
                  profile: bool):
         from dpfrl.training.trainer import Trainer
 
-        extra = [f"precision={precision}"] if precision else []
-        self.config = apply_overrides(resolve(preset, kind), [*overrides, *extra])
+        extra = {"precision": precision} if precision else {}
+        self.config = apply_overrides(resolve(preset, kind), merge_overrides(overrides, extra))
         self.trainer = Trainer(self.config, root / f"{kind}-{precision}", progress=False)
         self.breakdown = _Breakdown(self.trainer) if profile else None
         end_to_end = _end_to_end(self.trainer)
@@ -216,12 +217,13 @@ def breakdown_table(result: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
-def bench_model(preset: str, kind: str, seconds: float, overrides: list[str], rounds: int = 1) -> dict[str, Any]:
+def bench_model(preset: str, kind: str, seconds: float, overrides: Mapping[str, Any],
+                rounds: int = 1) -> dict[str, Any]:
     """Env-only, policy-only and end-to-end agent steps/s of one model (:func:`run_bench` with one variant)."""
     return run_bench(preset, [kind], seconds, overrides, rounds)["results"][kind]
 
 
-def run_bench(preset: str, models: list[str], seconds: float, overrides: list[str], rounds: int = 1,
+def run_bench(preset: str, models: list[str], seconds: float, overrides: Mapping[str, Any], rounds: int = 1,
               precisions: list[str] | None = None, profile: bool = False) -> dict[str, Any]:
     """Measure every model kind in ``models`` on ``preset`` (at each of ``precisions``; None: the config's);
     returns a JSON-ready dict. Every variant (model x precision) is built first; then each round runs every
@@ -232,7 +234,7 @@ def run_bench(preset: str, models: list[str], seconds: float, overrides: list[st
     check_int("rounds", rounds, 1)
     keys = [(kind, None) for kind in models] if not precisions else [(k, p) for k in models for p in precisions]
     with tempfile.TemporaryDirectory() as tmp:
-        variants = {(f"{k}@{p}" if p else k): _Variant(preset, k, p, list(overrides), Path(tmp), profile)
+        variants = {(f"{k}@{p}" if p else k): _Variant(preset, k, p, overrides, Path(tmp), profile)
                     for k, p in keys}
         for _ in range(rounds):
             for variant in variants.values():

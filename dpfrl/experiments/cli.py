@@ -41,7 +41,7 @@ from dpfrl.experiments.run_dir import (
 )
 from dpfrl.experiments.runspec import RunSpec, resolve_config, spec_preset, spec_preset_choice
 from dpfrl.training.checkpoint import checkpoint_config, load_checkpoint
-from dpfrl.training.config import TrainConfig, apply_overrides, check_seed, stored_config
+from dpfrl.training.config import TrainConfig, apply_overrides, check_seed, parse_override_flags, stored_config
 from dpfrl.training.files import RunLock, atomic_write
 
 __all__ = ["main"]
@@ -184,7 +184,7 @@ def spec_from_args(args) -> RunSpec:
     if args.preset is None and not getattr(args, "env", None):
         raise ConfigError("--preset or --env is required (see `dpfrl presets`), or --resume DIR")
     return RunSpec(args.preset, args.model, args.algo, args.seed, args.total_steps, args.budget_scale, args.device,
-                   tuple(args.overrides), env=getattr(args, "env", None),
+                   tuple(parse_override_flags(args.overrides).items()), env=getattr(args, "env", None),
                    wrappers=tuple(parse_wrapper_flag(text) for text in getattr(args, "wrappers", None) or ()))
 
 
@@ -230,7 +230,7 @@ def _resume_locked(args, run_dir: Path, lock: RunLock) -> int:
                               f"differs from {run_dir}/config.json ({recorded.model.kind}); refusing to mix two runs")
     config = dataclasses.replace(saved, total_steps=recorded.total_steps)
     if args.total_steps is not None:
-        config = apply_overrides(config, [f"total_steps={args.total_steps}"])
+        config = apply_overrides(config, {"total_steps": args.total_steps})
     _check_resume_flags(args, run_dir, saved)
     if int(data["step"]) >= config.total_steps and not final_evaluation_pending(run_dir):
         raise ConfigError(f"run {run_dir} already reached {data['step']} steps; raise --total-steps to continue")
@@ -245,7 +245,7 @@ def _check_resume_flags(args, run_dir: Path, saved: TrainConfig) -> None:
     if not (args.preset is not None or args.model or args.algo or args.overrides or args.env or args.wrappers):
         return
     if args.preset is None and args.env is None and not (args.model or args.algo or args.wrappers):
-        wanted = apply_overrides(saved, args.overrides)  # --set alone: on top of the saved config
+        wanted = apply_overrides(saved, parse_override_flags(args.overrides))  # --set alone: on top of the saved config
     else:
         wanted = resolve_config(spec_from_args(args), check_options=False)  # a mismatch is reported below
     part = differing_part(wanted, saved, ("env", "model", "algo", "precision"))
@@ -292,7 +292,8 @@ def cmd_bench(args) -> int:
     for precision in precisions or []:
         if precision not in PRECISIONS:
             raise ConfigError(f"--precisions: expected values of {', '.join(PRECISIONS)}, got {precision!r}")
-    result = run_bench(args.preset, [m for m in args.models.split(",") if m], args.seconds, args.overrides,
+    result = run_bench(args.preset, [m for m in args.models.split(",") if m], args.seconds,
+                       parse_override_flags(args.overrides),
                        args.rounds, precisions, args.profile)
     text = json.dumps(result, indent=2)
     print(text)
@@ -308,7 +309,7 @@ def cmd_demo(args) -> int:
     from dpfrl.experiments.presets import DEMO
 
     _check_total_steps(args.total_steps)
-    overrides = tuple(f"{k}={json.dumps(v)}" for k, v in DEMO["overrides"].items()
+    overrides = tuple((k, v) for k, v in DEMO["overrides"].items()
                       if not (k == "total_steps" and args.total_steps is not None))  # --total-steps wins
     config = resolve_config(RunSpec(DEMO["preset"], "dpfrl", DEMO["algo"], seed=0, total_steps=args.total_steps,
                                     overrides=overrides))

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 from typing import Any
 
 import gymnasium as gym
@@ -59,7 +58,7 @@ AUTHORS_CODE = {
 
 def _mountain_hike_authors(noise_length: int) -> TrainConfig:
     config = _mountain_hike(noise_length)
-    return apply_overrides(config, [f"{key}={json.dumps(value)}" for key, value in AUTHORS_CODE.items()])
+    return apply_overrides(config, AUTHORS_CODE)
 
 
 def _cue_memory() -> TrainConfig:
@@ -232,13 +231,13 @@ def preset_choice(env_name: str, action_space: gym.Space | None = None) -> tuple
     return "generic", f"{env_name} has {type(action_space).__name__} actions, {shown}"
 
 
-def env_overrides(config: TrainConfig, env_name: str) -> list[str]:
+def env_overrides(config: TrainConfig, env_name: str) -> dict[str, Any]:
     """Overrides that point ``config`` at ``env_name`` (an ``env.name``): the name, and, when it differs from the
     preset's env, empty options, wrappers and validation envs (the preset's belong to its own env)."""
     if env_name == config.env.name:
-        return []
-    return [f"env.name={json.dumps(env_name)}", "env.options={}", "env.wrappers=[]", "env.validation_envs=0",
-            "env.validation_options={}"]
+        return {}
+    return {"env.name": env_name, "env.options": {}, "env.wrappers": [], "env.validation_envs": 0,
+            "env.validation_options": {}}
 
 
 def preset_names() -> list[str]:

@@ -1,6 +1,6 @@
 """One training run as the CLI, the sweep and the Python API describe it, and the config it resolves to.
 
-A :class:`RunSpec` names a preset, a model, an algorithm, a seed, a budget and ``key=value`` overrides;
+A :class:`RunSpec` names a preset, a model, an algorithm, a seed, a budget and ``(key, value)`` overrides;
 :func:`resolve_config` turns it into the validated :class:`~dpfrl.training.config.TrainConfig` (resolving the
 preset once) and :func:`scale_budget` scales a config's budget. Training the config in a run directory is
 :func:`dpfrl.experiments.lifecycle.run_training`.
@@ -9,7 +9,6 @@ preset once) and :func:`scale_budget` scales a config's budget. Training the con
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +17,7 @@ from dpfrl.envs.factory import canonical_env_name, check_gym_id, gym_action_spac
 from dpfrl.errors import ConfigError
 from dpfrl.experiments.models import check_options as check_model_options
 from dpfrl.experiments.presets import FAMILY_PRESETS, env_overrides, preset_choice, resolve
-from dpfrl.training.config import TrainConfig, apply_overrides
+from dpfrl.training.config import TrainConfig, apply_overrides, merge_overrides
 
 __all__ = ["RunSpec", "resolve_config", "scale_budget", "spec_preset", "spec_preset_choice"]
 
@@ -36,8 +35,8 @@ class RunSpec:
     budget_scale: float | None = None
     """The preset's total_steps and log/checkpoint intervals times this (exclusive with total_steps)."""
     device: str | None = None
-    overrides: tuple[str, ...] = ()
-    """``key=value`` overrides applied last (they win over everything above)."""
+    overrides: tuple[tuple[str, Any], ...] = ()
+    """``(dotted key, value)`` overrides applied last, in order (they win over everything above)."""
     env: str | None = None
     """Train on this env instead of the preset's: a Gymnasium id, ``module:EnvId``, ``popgym:<Name>`` or one of
     our env families; the preset's env options are dropped when the env differs. Without a preset, the env's
@@ -83,21 +82,21 @@ def resolve_config(spec: RunSpec, check_options: bool = True) -> TrainConfig:
         raise ConfigError("--budget-scale and --total-steps: give one (the scale multiplies the preset's budget)")
     base = resolve(spec_preset(spec), spec.model, spec.algo)
     config = base if spec.budget_scale is None else scale_budget(base, spec.budget_scale)
-    flags = []
+    flags: dict[str, Any] = {}
     if spec.env is not None:
         name = canonical_env_name(spec.env)
         if name.startswith("gym:"):
             check_gym_id(name[4:])  # a missing module or id fails here, also with --print-config
-        flags += env_overrides(base, name)
+        flags.update(env_overrides(base, name))
     if spec.wrappers:
-        flags.append("env.wrappers=" + json.dumps([dict(w) for w in spec.wrappers]))
+        flags["env.wrappers"] = [dict(w) for w in spec.wrappers]  # replaces the preset's (a later --set wins)
     if spec.total_steps is not None:
-        flags.append(f"total_steps={spec.total_steps}")
+        flags["total_steps"] = spec.total_steps
     if spec.seed is not None:
-        flags.append(f"seed={spec.seed}")
+        flags["seed"] = spec.seed
     if spec.device is not None:
-        flags.append(f"device={json.dumps(spec.device)}")
-    config = apply_overrides(config, flags + list(spec.overrides))
+        flags["device"] = spec.device
+    config = apply_overrides(config, merge_overrides(flags, spec.overrides))
     if check_options:
         check_model_options(base.model, config.model)
     return config

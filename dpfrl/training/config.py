@@ -3,15 +3,18 @@
 ``TrainConfig`` holds ``env`` (EnvConfig), ``model`` (:class:`dpfrl.models.config.ModelConfig`), ``algo``
 (:class:`dpfrl.training.algo_config.AlgoConfig`) and the run settings; building it looks up the model's core
 kind and the algorithm in their registries, so an unknown name fails there.
-``apply_overrides(config, ["algo.lr=3e-4", "model.belief.num_particles=10"])`` returns a new
-config; an unknown key or a value of the wrong type raises ``ConfigError`` with one line naming it.
+``apply_overrides(config, {"algo.lr": 3e-4, "model.belief.num_particles": 10})`` returns a new config; an
+unknown key or a value of the wrong type raises ``ConfigError`` with one line naming it.
+:func:`parse_override_flags` reads such a mapping from the command line's ``KEY=VALUE`` strings.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import typing
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,7 +28,7 @@ from dpfrl.training.algo_config import AlgoConfig
 from dpfrl.training.algorithms import get_algorithm
 
 __all__ = ["SEED_MAX", "AlgoConfig", "EnvConfig", "TrainConfig", "apply_overrides", "check_seed", "config_from_dict",
-           "stored_config"]
+           "merge_overrides", "parse_override_flags", "stored_config"]
 
 SEED_MAX = 2**32 - 1
 """The largest seed (training and evaluation): numpy's and every generator's range."""
@@ -154,14 +157,15 @@ def stored_config(data: dict[str, Any]) -> TrainConfig:
     return config_from_dict(TrainConfig, {**STORED_DEFAULTS, **data})
 
 
-def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """Apply ``key=value`` overrides with dotted keys (``env.options.X`` takes any option name)."""
+def apply_overrides(config: TrainConfig, overrides: Mapping[str, Any]) -> TrainConfig:
+    """Apply ``{dotted.key: value}`` overrides in order (``env.options.X`` takes any option name).
+
+    The values are Python objects (``{"algo.lr": 3e-4, "env.wrappers": [{"name": "flicker", "p": 0.5}]}``),
+    checked and converted to each field's type as a config file's are; :func:`parse_override_flags` reads them
+    from ``KEY=VALUE`` strings."""
     data = config.to_dict()
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. algo.lr=3e-4")
-        key, raw = item.split("=", 1)
-        parts = key.strip().split(".")
+    for key, value in overrides.items():
+        parts = key.split(".")
         node = data
         for part in parts[:-1]:
             if not isinstance(node, dict) or part not in node:
@@ -172,8 +176,33 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
             raise ConfigError(f"unknown config key {key!r}; see `dpfrl train --print-config` for the keys")
         if key == "model.belief.hidden_size":
             raise ConfigError("model.belief.hidden_size is set by model.hidden_size; override that instead")
-        node[parts[-1]] = _parse_value(raw)
+        node[parts[-1]] = copy.deepcopy(value)  # the config never shares a caller's list or dict
     return config_from_dict(TrainConfig, data)
+
+
+def merge_overrides(*overrides: Mapping[str, Any] | Iterable[tuple[str, Any]]) -> dict[str, Any]:
+    """Several override mappings (or ``(key, value)`` pairs) as one, in order: a key given again takes the later
+    value and moves to the end, so applying the result is applying each override in turn."""
+    out: dict[str, Any] = {}
+    for part in overrides:
+        for key, value in (part.items() if isinstance(part, Mapping) else part):
+            out.pop(key, None)
+            out[key] = value
+    return out
+
+
+def parse_override_flags(flags: Iterable[str]) -> dict[str, Any]:
+    """Command-line ``KEY=VALUE`` strings (``--set``) as the mapping :func:`apply_overrides` takes.
+
+    A value is read as JSON (``3e-4``, ``[64, 64]``, ``{"p": 0.5}``, ``"text"``), else ``true``/``false`` in
+    any case, else kept as the text itself (``algo.name=ppo``); a key given again takes the later value."""
+    pairs = []
+    for item in flags:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. algo.lr=3e-4")
+        key, raw = item.split("=", 1)
+        pairs.append((key.strip(), _parse_value(raw)))
+    return merge_overrides(pairs)
 
 
 def _parse_value(raw: str) -> Any:

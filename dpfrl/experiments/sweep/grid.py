@@ -14,7 +14,7 @@ from typing import Any
 from dpfrl.checks import check_int, check_number, is_int
 from dpfrl.errors import ConfigError
 from dpfrl.experiments.runspec import RunSpec, resolve_config
-from dpfrl.training.config import TrainConfig
+from dpfrl.training.config import TrainConfig, merge_overrides, parse_override_flags
 
 __all__ = ["GRID_KEYS", "Grid", "Trial", "expand", "grid_from_args", "load_grid_file"]
 
@@ -29,8 +29,8 @@ class Grid:
     models: tuple[str, ...] = ("dpfrl",)
     seeds: tuple[int, ...] = (0,)
     total_steps: int | None = None
-    overrides: tuple[str, ...] = ()
-    """``key=value`` applied to every trial (to the models it applies to; see :func:`expand`)."""
+    overrides: tuple[tuple[str, Any], ...] = ()
+    """``(dotted key, value)`` applied to every trial (to the models it applies to; see :func:`expand`)."""
     vary: tuple[tuple[str, tuple[Any, ...]], ...] = ()
     """``(key, values)`` axes of the grid; each combination is one more sub-directory level."""
     algo: str | None = None
@@ -83,12 +83,12 @@ def _flatten(mapping: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]
     return out
 
 
-def _overrides(path: str, value: Any) -> list[str]:
-    """A grid file's ``overrides`` (a mapping, or KEY=VALUE strings) as KEY=VALUE strings."""
+def _overrides(path: str, value: Any) -> dict[str, Any]:
+    """A grid file's ``overrides`` (a mapping, or KEY=VALUE strings) as ``{dotted key: value}``."""
     if isinstance(value, dict):
-        return [f"{k}={json.dumps(v)}" for k, v in _flatten(value)]
+        return dict(_flatten(value))
     if isinstance(value, list) and all(isinstance(v, str) and "=" in v for v in value):
-        return list(value)
+        return parse_override_flags(value)
     raise ConfigError(f"{path}: overrides: expected a mapping or a list of KEY=VALUE strings, got {value!r}")
 
 
@@ -220,7 +220,7 @@ def grid_from_args(args) -> Grid:
     for key in ("total_steps", "algo", "budget_scale"):
         if getattr(args, key) is not None:
             data[key] = getattr(args, key)
-    data["overrides"] = [*data.get("overrides", []), *args.overrides]
+    data["overrides"] = merge_overrides(data.get("overrides", {}), parse_override_flags(args.overrides))
     data["vary"] = [*data.get("vary", []), *(_parse_vary_flag(v) for v in args.vary)]
     if not data.get("presets"):
         raise ConfigError("no presets: pass --preset P (repeatable) or a --grid file with presets (see `dpfrl presets`)")
@@ -231,7 +231,7 @@ def grid_from_args(args) -> Grid:
         raise ConfigError(f"vary: key {next(k for k in keys if keys.count(k) > 1)!r} given twice")
     return Grid(presets=tuple(data["presets"]), models=tuple(data.get("models", ["dpfrl"])),
                 seeds=tuple(data.get("seeds", [0])), total_steps=data.get("total_steps"),
-                overrides=tuple(data["overrides"]), vary=tuple(data["vary"]), algo=data.get("algo"),
+                overrides=tuple(data["overrides"].items()), vary=tuple(data["vary"]), algo=data.get("algo"),
                 budget_scale=data.get("budget_scale"))
 
 
@@ -244,16 +244,17 @@ def _tag(assignment: tuple[tuple[str, Any], ...]) -> str:
     return re.sub(r"[^A-Za-z0-9._=,+-]", "_", ",".join(parts))
 
 
-def _applicable(preset: str, model: str, algo: str | None, overrides: tuple[str, ...]) -> tuple[list[str], list[str]]:
+def _applicable(preset: str, model: str, algo: str | None,
+                overrides: tuple[tuple[str, Any], ...]) -> tuple[dict[str, Any], dict[str, Any]]:
     """Split shared overrides into those the model uses and those it does not (e.g. belief options for gru)."""
     from dpfrl.experiments.models import inapplicable_options
     from dpfrl.experiments.presets import resolve
 
     unused = {f"model.{k}" for k in inapplicable_options(resolve(preset, model, algo).model)}
-    keep: list[str] = []
-    dropped: list[str] = []
-    for item in overrides:
-        (dropped if item.split("=", 1)[0].strip() in unused else keep).append(item)
+    keep: dict[str, Any] = {}
+    dropped: dict[str, Any] = {}
+    for key, value in overrides:
+        (dropped if key in unused else keep)[key] = value
     return keep, dropped
 
 
@@ -277,13 +278,14 @@ def expand(grid: Grid, out: Path, device: str | None = None) -> list[Trial]:
     for preset, model, seed, combo in itertools.product(grid.presets, grid.models, grid.seeds, combos):
         keep, dropped = _applicable(preset, model, grid.algo, grid.overrides)
         assignment = tuple(zip(keys, combo, strict=True))
-        varied = [f"{k}={json.dumps(v)}" for k, v in assignment]
-        spec = RunSpec(preset, model, grid.algo, seed, grid.total_steps, grid.budget_scale, device, tuple(keep + varied))
+        overrides = tuple(merge_overrides(keep, assignment).items())
+        spec = RunSpec(preset, model, grid.algo, seed, grid.total_steps, grid.budget_scale, device, overrides)
         config = resolve_config(spec)
         _check_env_options(config)
         tag = _tag(assignment)
         run_dir = Path(out) / preset / model / f"s{seed}" / tag if tag else Path(out) / preset / model / f"s{seed}"
-        trials.append(Trial(preset, model, seed, tag, run_dir, config, tuple(dropped)))
+        trials.append(Trial(preset, model, seed, tag, run_dir, config,
+                            tuple(f"{k}={json.dumps(v)}" for k, v in dropped.items())))
     names = [t.run_dir for t in trials]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
