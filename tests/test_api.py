@@ -145,6 +145,13 @@ def test_cli_env_and_wrapper_flags(capsys):
     assert config["env"] == {"name": "gym:CartPoleNoVel-v1", "options": {}, "validation_envs": 0, "validation_options": {},
                              "validation_steps_per_update": 1, "wrappers": [{"name": "flicker", "p": 0.25}]}
     assert config["algo"]["num_envs"] == generic.algo.num_envs and config["eval_episodes"] == generic.eval_episodes
+    # --wrapper replaces the preset's wrappers; a later --set env.wrappers replaces them again
+    assert cli.main(["train", "--env", "CartPoleNoVel-v1", "--model", "gru", "--wrapper", "flicker:p=0.25",
+                     "--set", 'env.wrappers=[{"name": "gaussian_noise", "std": 0.1}]', "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["env"]["wrappers"] == [{"name": "gaussian_noise", "std": 0.1}]
+    assert cli.main(["train", "--preset", "generic", "--model", "gru", "--set", 'env.wrappers=[{"name": "flicker", '
+                     '"p": 0.5}]', "--set", 'env.wrappers=[]', "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["env"]["wrappers"] == []
     assert cli.main(["train", "--env", "cue-memory", "--print-config"]) == 0
     config = json.loads(capsys.readouterr().out)
     assert config["env"]["options"] == resolve("cue-memory").env.options  # the family's own preset, its options kept
