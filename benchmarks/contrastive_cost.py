@@ -19,6 +19,7 @@ import json
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import torch
 from training_loop import measure_updates
@@ -27,8 +28,9 @@ from dpfrl.experiments.presets import resolve
 from dpfrl.training.config import apply_overrides
 from dpfrl.training.trainer import Trainer
 
-VARIANTS = {"linear": (), "bilinear": ('model.belief.fobs="bilinear"',),
-            "bilinear+contrastive": ('model.belief.fobs="bilinear"', "model.belief.contrastive_coef=0.1")}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "linear": {}, "bilinear": {"model.belief.fobs": "bilinear"},
+    "bilinear+contrastive": {"model.belief.fobs": "bilinear", "model.belief.contrastive_coef": 0.1}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     trainers = {}
     for name, overrides in VARIANTS.items():
         torch.manual_seed(0)
-        config = apply_overrides(resolve(args.preset, "dpfrl"), [f"torch_threads={args.threads}", *overrides])
+        config = apply_overrides(resolve(args.preset, "dpfrl"), {"torch_threads": args.threads, **overrides})
         trainers[name] = Trainer(config, tempfile.mkdtemp(), progress=False)
         measure_updates(trainers[name], 2)
     update_ms = {name: [] for name in VARIANTS}

@@ -16,6 +16,7 @@ import argparse
 import json
 import sys
 import tempfile
+from typing import Any
 
 import torch
 from training_loop import measure_updates
@@ -24,7 +25,8 @@ from dpfrl.experiments.presets import resolve
 from dpfrl.training.config import apply_overrides
 from dpfrl.training.trainer import Trainer
 
-VARIANTS = {"shared": (), "critic-gru": ('model.critic_core="gru"', 'algo.grad_clip="separate"')}
+VARIANTS: dict[str, dict[str, Any]] = {"shared": {}, "critic-gru": {"model.critic_core": "gru",
+                                                                     "algo.grad_clip": "separate"}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     trainers = {}
     for name, overrides in VARIANTS.items():
         torch.manual_seed(0)
-        config = apply_overrides(resolve(args.preset, args.model), [f"torch_threads={args.threads}", *overrides])
+        config = apply_overrides(resolve(args.preset, args.model), {"torch_threads": args.threads, **overrides})
         trainers[name] = Trainer(config, tempfile.mkdtemp(), progress=False)
         measure_updates(trainers[name], 3)
     totals = dict.fromkeys(VARIANTS, 0.0)

@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dpfrl.experiments.models import check_options
 from dpfrl.experiments.presets import env_overrides, resolve
-from dpfrl.training.config import apply_overrides
+from dpfrl.training.config import apply_overrides, merge_overrides, parse_override_flags
 from dpfrl.training.evaluation import evaluate
 from dpfrl.training.trainer import Trainer
 
@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="append the result line here")
     args = parser.parse_args(argv)
     base = resolve("generic", args.model)
-    flags = [*env_overrides(base, f"gym:{args.env}"), f"seed={args.seed}", "torch_threads=1", *args.overrides]
+    flags = merge_overrides(env_overrides(base, f"gym:{args.env}"), {"seed": args.seed, "torch_threads": 1},
+                            parse_override_flags(args.overrides))
     config = apply_overrides(base, flags)
     check_options(base.model, config.model)
     run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="generic-"))

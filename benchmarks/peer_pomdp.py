@@ -234,17 +234,17 @@ def parse_overrides(flags: list[str], models: list[str], env_id: str = "CartPole
     naming the flag."""
     from dpfrl.errors import ConfigError
     from dpfrl.experiments.presets import resolve
-    from dpfrl.training.config import apply_overrides
+    from dpfrl.training.config import apply_overrides, parse_override_flags
 
     data: dict[str, Any] = {}
-    for model in [m for m in models if m != "recurrent-ppo"] or ["gru"]:
-        try:
-            data = apply_overrides(resolve(preset or default_preset_of(env_id), model), flags).to_dict()
-        except (ConfigError, ValueError) as exc:
-            raise ValueError(f"--set: {exc}") from None
+    try:
+        overrides = parse_override_flags(flags)
+        for model in [m for m in models if m != "recurrent-ppo"] or ["gru"]:
+            data = apply_overrides(resolve(preset or default_preset_of(env_id), model), overrides).to_dict()
+    except (ConfigError, ValueError) as exc:
+        raise ValueError(f"--set: {exc}") from None
     out: dict[str, Any] = {}
-    for flag in flags:
-        key = flag.split("=", 1)[0].strip()
+    for key in overrides:
         node: Any = data
         for part in key.split("."):
             node = node[part]

@@ -122,9 +122,9 @@ class Ours:
         from dpfrl.training.config import apply_overrides
         from dpfrl.training.trainer import Trainer
 
-        overrides = [f"algo.num_envs={num_envs}", f"env.options.env_groups={env_groups}"]
+        overrides = {"algo.num_envs": num_envs, "env.options.env_groups": env_groups}
         if threads:
-            overrides += [f"torch_threads={threads}", f"env.options.num_threads={threads}"]
+            overrides.update({"torch_threads": threads, "env.options.num_threads": threads})
         self.config = config = apply_overrides(resolve(f"flickering-atari-{game}", model), overrides)
         self._tmp = tempfile.TemporaryDirectory()
         self.trainer = Trainer(config, self._tmp.name, progress=False)

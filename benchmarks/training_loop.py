@@ -11,8 +11,8 @@ from dpfrl.training.trainer import Trainer
 
 def build_trainer(preset: str, model: str, threads: int, groups: int, run_dir: str) -> Trainer:
     """The preset's trainer with ``threads`` torch and C++ env threads and the env in ``groups`` groups."""
-    config = apply_overrides(resolve(preset, model), [
-        f"torch_threads={threads}", f"env.options.num_threads={threads}", f"env.options.env_groups={groups}"])
+    config = apply_overrides(resolve(preset, model), {
+        "torch_threads": threads, "env.options.num_threads": threads, "env.options.env_groups": groups})
     return Trainer(config, run_dir, progress=False)
 
 
