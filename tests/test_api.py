@@ -119,7 +119,7 @@ def test_existing_run_dir_is_refused(tmp_path):
 
 # ----------------------------------------------------------------------------- wrappers from the config
 def test_wrappers_from_config_and_overrides(tmp_path):
-    config = apply_overrides(resolve("generic", "gru"), ['env.wrappers=[{"name": "flicker", "p": 1.0}]'])
+    config = apply_overrides(resolve("generic", "gru"), {"env.wrappers": [{"name": "flicker", "p": 1.0}]})
     assert config.env.wrappers == ({"name": "flicker", "p": 1.0},)
     env = make_vec_env(config.env.name, config.env.options, 3, 0, config.env.wrappers)
     obs, _ = env.reset(seed=0)
@@ -128,9 +128,9 @@ def test_wrappers_from_config_and_overrides(tmp_path):
     assert np.all(obs == 0)
     env.close()
     with pytest.raises(ConfigError, match=r"env.wrappers\[0\].*missing option"):
-        apply_overrides(config, ['env.wrappers=[{"name": "flicker"}]'])
+        apply_overrides(config, {"env.wrappers": [{"name": "flicker"}]})
     with pytest.raises(ConfigError, match="natively vectorised"):
-        apply_overrides(resolve("cue-memory"), ['env.wrappers=[{"name": "flicker", "p": 0.5}]'])
+        apply_overrides(resolve("cue-memory"), {"env.wrappers": [{"name": "flicker", "p": 0.5}]})
     run = dpfrl.train("CartPoleNoVel-v1", model="gru", total_steps=256, run_dir=tmp_path / "run",
                       env__wrappers=[{"name": "gaussian_noise", "std": 0.1}, {"name": "flicker", "p": 0.5}], **TINY)
     assert [w["name"] for w in run.config.env.wrappers] == ["gaussian_noise", "flicker"]
@@ -145,6 +145,13 @@ def test_cli_env_and_wrapper_flags(capsys):
     assert config["env"] == {"name": "gym:CartPoleNoVel-v1", "options": {}, "validation_envs": 0, "validation_options": {},
                              "validation_steps_per_update": 1, "wrappers": [{"name": "flicker", "p": 0.25}]}
     assert config["algo"]["num_envs"] == generic.algo.num_envs and config["eval_episodes"] == generic.eval_episodes
+    # --wrapper replaces the preset's wrappers; a later --set env.wrappers replaces them again
+    assert cli.main(["train", "--env", "CartPoleNoVel-v1", "--model", "gru", "--wrapper", "flicker:p=0.25",
+                     "--set", 'env.wrappers=[{"name": "gaussian_noise", "std": 0.1}]', "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["env"]["wrappers"] == [{"name": "gaussian_noise", "std": 0.1}]
+    assert cli.main(["train", "--preset", "generic", "--model", "gru", "--set", 'env.wrappers=[{"name": "flicker", '
+                     '"p": 0.5}]', "--set", 'env.wrappers=[]', "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["env"]["wrappers"] == []
     assert cli.main(["train", "--env", "cue-memory", "--print-config"]) == 0
     config = json.loads(capsys.readouterr().out)
     assert config["env"]["options"] == resolve("cue-memory").env.options  # the family's own preset, its options kept
@@ -286,7 +293,7 @@ def test_api_trains_cue_memory_to_its_threshold(tmp_path):
 
 # ----------------------------------------------------------------------------- normaliser, schedule, POPGym
 def test_observation_normaliser_and_linear_lr(tmp_path):
-    config = apply_overrides(resolve("generic", "gru"), ["total_steps=512", "torch_threads=1", "eval_episodes=0"])
+    config = apply_overrides(resolve("generic", "gru"), {"total_steps": 512, "torch_threads": 1, "eval_episodes": 0})
     trainer = Trainer(config, tmp_path / "run", progress=False)
     norm = trainer.model.obs_norm
     assert norm is not None
@@ -305,8 +312,8 @@ def test_observation_normaliser_and_linear_lr(tmp_path):
 
 @pytest.mark.parametrize("schedule,factors", [("constant", [1.0, 1.0]), ("linear", [1.0, 0.5])])
 def test_clip_schedule(tmp_path, schedule, factors):
-    config = apply_overrides(resolve("generic", "gru"), ["total_steps=512", "torch_threads=1", "eval_episodes=0",
-                                                         f"algo.clip_schedule={schedule}"])
+    config = apply_overrides(resolve("generic", "gru"), {"total_steps": 512, "torch_threads": 1, "eval_episodes": 0,
+                                                         "algo.clip_schedule": schedule})
     trainer = Trainer(config, tmp_path / "run", progress=False)
     update, seen = trainer.algorithm.update, []
 
