@@ -122,7 +122,17 @@ class MultiCategoricalHead(ActionHead):
         return out.astype(self.space.dtype)
 
 
-class BernoulliHead(ActionHead):
+class _IndependentComponents(ActionHead):
+    """A head whose distribution is a product over action components: log-probabilities and entropies summed."""
+
+    def log_prob(self, dist, action):
+        return dist.log_prob(action).sum(-1)
+
+    def entropy(self, dist):
+        return dist.entropy().sum(-1)
+
+
+class BernoulliHead(_IndependentComponents):
     """MultiBinary actions: independent Bernoullis; the env receives int8 arrays of the space's shape."""
 
     def dist(self, out, latent, log_std, validate=None):
@@ -134,18 +144,12 @@ class BernoulliHead(ActionHead):
         u = torch.rand(dist.logits.shape, generator=generator, device=dist.logits.device, dtype=dist.logits.dtype)
         return (u < dist.probs).to(dist.logits.dtype)
 
-    def log_prob(self, dist, action):
-        return dist.log_prob(action).sum(-1)
-
-    def entropy(self, dist):
-        return dist.entropy().sum(-1)
-
     def env_action(self, action):
         out = action.cpu().numpy()
         return out.reshape(out.shape[0], *self.space.shape).astype(np.int8)
 
 
-class GaussianHead(ActionHead):
+class GaussianHead(_IndependentComponents):
     """1-D Box actions: a Normal with a state-independent std ``exp(log_std)`` per action component.
 
     ``scaling`` (``model.action_scaling``): the Gaussian acts in [-1, 1] units, mapped affinely onto the Box
@@ -174,12 +178,6 @@ class GaussianHead(ActionHead):
             return dist.mean
         eps = torch.randn(dist.mean.shape, generator=generator, device=dist.mean.device, dtype=dist.mean.dtype)
         return dist.mean + dist.stddev * eps
-
-    def log_prob(self, dist, action):
-        return dist.log_prob(action).sum(-1)
-
-    def entropy(self, dist):
-        return dist.entropy().sum(-1)
 
     def env_action(self, action):
         out = action.cpu().numpy()
