@@ -31,6 +31,9 @@ Starting from h = 0 the particles stay non-negative.
 
 PF-LSTM (the LSTM counterpart of PF-RNNs): a particle holds ``[h, c]`` (S = 2H); the candidate memory
 gets the same learned Gaussian noise: g = W_g [h, x] + b_g + eps, c' = f*c + i*tanh(g), h' = o*tanh(c').
+
+The cells are the registry :data:`CELLS` (:func:`register_cell`); each builds itself from the belief options with
+``from_options`` and declares the options it reads beside its code (:mod:`dpfrl.belief.options`).
 """
 
 from __future__ import annotations
@@ -39,11 +42,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from dpfrl.belief.options import DeclaresOptions, register_in
+from dpfrl.checks import check_choice
 from dpfrl.perf.deferred_grad import DeferredGradLinear
 
-__all__ = ["CELLS", "AuthorsPFGRUCell", "PFGRUCell", "PFLSTMCell", "TransitionCell", "make_transition"]
+__all__ = ["CELLS", "AuthorsPFGRUCell", "PFGRUCell", "PFLSTMCell", "TransitionCell", "make_transition", "register_cell"]
 
-CELLS = ("pfgru", "pflstm", "pfgru-authors")
+CELLS: dict[str, type[TransitionCell]] = {}
+"""The registry of transition cells (``model.belief.cell``): one entry per :func:`register_cell`."""
 
 _ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu}
 
@@ -60,7 +66,12 @@ def _noise(like: torch.Tensor, generator: torch.Generator | None, noise: torch.T
     return torch.randn(like.shape, generator=generator, device=like.device, dtype=like.dtype)
 
 
-class TransitionCell(nn.Module):
+def register_cell(name: str):
+    """Class decorator: make ``model.belief.cell = name`` build this cell (via its ``from_options``)."""
+    return register_in(CELLS, "cell", name)
+
+
+class TransitionCell(DeclaresOptions, nn.Module):
     """Common interface: ``forward(particles [B,K,S], x [B,D], generator, noise) -> particles [B,K,S]``.
 
     ``noise`` (optional) is the standard normal draw ``[B, K, H]`` of the step; without it one is drawn
@@ -72,6 +83,12 @@ class TransitionCell(nn.Module):
 
     hidden_size: int
     state_size: int
+
+    @classmethod
+    def from_options(cls, input_size: int, hidden_size: int, min_std: float, activation: str = "tanh",
+                     num_particles: int | None = None) -> TransitionCell:
+        """The cell for the belief options (``activation`` and ``num_particles`` where it reads them)."""
+        raise NotImplementedError
 
     def project(self, x: torch.Tensor) -> torch.Tensor | None:
         """The input-dependent half of the cell's affine maps (with the biases), ``[..., P]``; None for a cell
@@ -86,6 +103,13 @@ class TransitionCell(nn.Module):
 
 class PFGRUCell(TransitionCell):
     """Stochastic GRU cell over particles (PF-GRU)."""
+
+    options = {"activation": "activation applies to cell 'pfgru' only"}
+
+    @classmethod
+    def from_options(cls, input_size: int, hidden_size: int, min_std: float, activation: str = "tanh",
+                     num_particles: int | None = None) -> TransitionCell:
+        return cls(input_size, hidden_size, min_std=min_std, activation=activation)
 
     def __init__(self, input_size: int, hidden_size: int, min_std: float = 1e-3, activation: str = "tanh"):
         super().__init__()
@@ -123,6 +147,16 @@ class PFGRUCell(TransitionCell):
 
 class AuthorsPFGRUCell(TransitionCell):
     """The authors' code's PF-GRU: std from the r-gated layer, BatchNorm over particle slots, then ReLU."""
+
+    reasons = {"activation": "activation applies to cell 'pfgru' only (pfgru-authors has ReLU after its BatchNorm "
+                             "over particle slots)"}
+
+    @classmethod
+    def from_options(cls, input_size: int, hidden_size: int, min_std: float, activation: str = "tanh",
+                     num_particles: int | None = None) -> TransitionCell:
+        if num_particles is None:
+            raise ValueError("cell 'pfgru-authors': needs num_particles (its BatchNorm is over the particle slots)")
+        return cls(input_size, hidden_size, num_particles, min_std=min_std)
 
     def __init__(self, input_size: int, hidden_size: int, num_particles: int, min_std: float = 1e-3):
         super().__init__()
@@ -162,6 +196,13 @@ class AuthorsPFGRUCell(TransitionCell):
 class PFLSTMCell(TransitionCell):
     """Stochastic LSTM cell over particles (PF-LSTM); a particle is ``[h, c]``."""
 
+    @classmethod
+    def from_options(cls, input_size: int, hidden_size: int, min_std: float, activation: str = "tanh",
+                     num_particles: int | None = None) -> TransitionCell:
+        if activation != "tanh":
+            raise ValueError(f"activation: PF-LSTM uses tanh only, got {activation!r}")
+        return cls(input_size, hidden_size, min_std=min_std)
+
     def __init__(self, input_size: int, hidden_size: int, min_std: float = 1e-3):
         super().__init__()
         if min_std < 0:
@@ -192,20 +233,16 @@ class PFLSTMCell(TransitionCell):
         return (out, std) if return_std else out
 
 
+register_cell("pfgru")(PFGRUCell)
+register_cell("pflstm")(PFLSTMCell)
+register_cell("pfgru-authors")(AuthorsPFGRUCell)
+
+
 def make_transition(
     cell: str, input_size: int, hidden_size: int, min_std: float, activation: str = "tanh",
     num_particles: int | None = None,
 ) -> TransitionCell:
-    """Build the transition cell named ``cell`` ("pfgru", "pflstm" or "pfgru-authors", which needs
-    ``num_particles``)."""
-    if cell == "pfgru":
-        return PFGRUCell(input_size, hidden_size, min_std=min_std, activation=activation)
-    if cell == "pfgru-authors":
-        if num_particles is None:
-            raise ValueError("cell 'pfgru-authors': needs num_particles (its BatchNorm is over the particle slots)")
-        return AuthorsPFGRUCell(input_size, hidden_size, num_particles, min_std=min_std)
-    if cell == "pflstm":
-        if activation != "tanh":
-            raise ValueError(f"activation: PF-LSTM uses tanh only, got {activation!r}")
-        return PFLSTMCell(input_size, hidden_size, min_std=min_std)
-    raise ValueError(f"cell: expected one of {', '.join(CELLS)}, got {cell!r}")
+    """Build the transition cell registered as ``cell`` (:data:`CELLS`: "pfgru", "pflstm" or "pfgru-authors",
+    which needs ``num_particles``)."""
+    check_choice("cell", cell, CELLS, error=ValueError)
+    return CELLS[cell].from_options(input_size, hidden_size, min_std, activation, num_particles=num_particles)
