@@ -31,27 +31,79 @@ for vectors). Everything else is DPFRL's: the density takes f_obs's place in the
 it is trained end to end by the RL loss only, with no reconstruction loss (paper Sec. 4.5).
 
 Both share ``forward(belief, hidden, x, obs) -> belief``; the discriminative forms ignore ``obs``, the
-generative one ignores ``x``.
+generative one ignores ``x``. The two are the registry :data:`COMPATIBILITIES` (:func:`register_compatibility`);
+each entry, like each f_obs form, declares the belief options it reads beside its code (:mod:`dpfrl.belief.options`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
+from dpfrl.belief.options import DeclaresOptions, register_in, unused_in
 from dpfrl.belief.particles import ParticleBelief, normalise_log_weights
 from dpfrl.checks import check_choice, check_int
 from dpfrl.networks.decoders import GaussianDecoder
 from dpfrl.perf.deferred_grad import DeferredGradLinear
 
-__all__ = ["COMPATIBILITIES", "FOBS_FORMS", "BilinearCompatibility", "CompatibilityFunction", "GenerativeCompatibility",
-           "make_compatibility", "register_fobs"]
+__all__ = ["COMPATIBILITIES", "CONTRASTIVE_OPTIONS", "CONTRASTIVE_REASON", "FOBS_FORMS", "FOBS_MODELS",
+           "BilinearCompatibility", "CompatibilityFunction", "GenerativeCompatibility", "MLPCompatibility",
+           "ObservationUpdate", "make_compatibility", "register_compatibility", "register_fobs"]
+
+FOBS_MODELS = ("dpfrl", "dpfrl-p1", "dpfrl-mean", "dpfrl-grumerge")
+"""The named models (``dpfrl models``) with a discriminative f_obs, those the contrastive loss applies to."""
+CONTRASTIVE_OPTIONS = ("contrastive_coef", "contrastive_detach_particles")
+"""The options of the contrastive loss on f_obs (dpfrl.belief.contrastive)."""
+CONTRASTIVE_REASON = f"the contrastive loss trains a discriminative f_obs, which models {', '.join(FOBS_MODELS)} have"
+"""Why the contrastive options do not apply where there is no discriminative f_obs."""
+
+COMPATIBILITIES: dict[str, type[ObservationUpdate]] = {}
+"""The registry of observation updates (``model.belief.compatibility``): one entry per :func:`register_compatibility`;
+the discriminative one takes a form of :data:`FOBS_FORMS`."""
 
 
-class _Discriminative(nn.Module):
+def register_compatibility(name: str):
+    """Class decorator: make ``model.belief.compatibility = name`` build this update (via its ``from_options``)."""
+    return register_in(COMPATIBILITIES, "compatibility", name)
+
+
+class ObservationUpdate(DeclaresOptions, nn.Module):
+    """An observation update of the particle weights, ``forward(belief, hidden, x, obs) -> belief``."""
+
+    @classmethod
+    def from_options(cls, hidden_size: int, input_size: int, obs_shape: tuple[int, ...] | None,
+                     decoder_hidden: tuple[int, ...], hidden_units: int, form: str | None) -> nn.Module:
+        """The update for the belief options (:func:`make_compatibility` names them)."""
+        raise NotImplementedError
+
+
+@register_compatibility("discriminative")
+class _Discriminative(ObservationUpdate):
     """The shared weight update of the discriminative forms."""
+
+    options: ClassVar[Mapping[str, str]] = {
+        **{f: f"{f} applies to compatibility 'discriminative' only" for f in ("fobs_input", "fobs_hidden", "fobs")},
+        **{f: CONTRASTIVE_REASON for f in CONTRASTIVE_OPTIONS}}
+
+    @classmethod
+    def from_options(cls, hidden_size: int, input_size: int, obs_shape: tuple[int, ...] | None,
+                     decoder_hidden: tuple[int, ...], hidden_units: int, form: str | None) -> nn.Module:
+        form = form or ("mlp" if hidden_units else "linear")
+        check_choice("fobs", form, FOBS_FORMS, error=ValueError)
+        return FOBS_FORMS[form](hidden_size, input_size, hidden_units)
+
+    @classmethod
+    def unused_options(cls, config: Any) -> dict[str, str]:
+        """Those of the f_obs forms that ``config.fobs`` does not read; contrastive_detach_particles without the
+        contrastive loss."""
+        out = unused_in(FOBS_FORMS, config.fobs, config)
+        if config.contrastive_coef == 0:
+            out["contrastive_detach_particles"] = "contrastive_detach_particles applies with contrastive_coef > 0"
+        return out
 
     def log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -71,24 +123,28 @@ def _at_least_fp32(t: torch.Tensor) -> torch.Tensor:
     return t.to(torch.promote_types(t.dtype, torch.float32))
 
 
-FOBS_FORMS: dict[str, type[_Discriminative]] = {}
+class _FObsForm(_Discriminative):
+    """A form of the discriminative f_obs (:data:`FOBS_FORMS`); its ``options`` are among the forms'."""
+
+    options: ClassVar[Mapping[str, str]] = {}
+
+    @classmethod
+    def unused_options(cls, config: Any) -> dict[str, str]:
+        return {}
+
+
+FOBS_FORMS: dict[str, type[_FObsForm]] = {}
 """The registry of discriminative f_obs forms (``model.belief.fobs``): one entry per :func:`register_fobs`."""
 
 
 def register_fobs(name: str):
     """Class decorator: make ``model.belief.fobs = name`` build this form, as ``cls(hidden_size, input_size,
     hidden_units)``."""
-    def register(cls):
-        if name in FOBS_FORMS and FOBS_FORMS[name] is not cls:
-            raise ValueError(f"f_obs form {name!r} is already registered ({FOBS_FORMS[name].__name__})")
-        FOBS_FORMS[name] = cls
-        return cls
-    return register
+    return register_in(FOBS_FORMS, "f_obs form", name)
 
 
-@register_fobs("mlp")
 @register_fobs("linear")
-class CompatibilityFunction(_Discriminative):
+class CompatibilityFunction(_FObsForm):
     """log f_obs on ``[h_t^i, x_t]``, ``[B, K]``: one linear layer (``hidden_units=0``, the paper's ``linear``)
     or an MLP with one ReLU layer of ``hidden_units`` units (``mlp``)."""
 
@@ -118,8 +174,15 @@ class CompatibilityFunction(_Discriminative):
         return self.out(torch.relu(pre)).squeeze(-1)
 
 
+@register_fobs("mlp")
+class MLPCompatibility(CompatibilityFunction):
+    """The ``mlp`` f_obs: :class:`CompatibilityFunction` with ``hidden_units`` > 0 (one hidden ReLU layer)."""
+
+    options = {"fobs_hidden": "fobs_hidden applies to fobs 'mlp' only, not {fobs!r}"}
+
+
 @register_fobs("bilinear")
-class BilinearCompatibility(_Discriminative):
+class BilinearCompatibility(_FObsForm):
     """log f_obs = ``h^T W x + w_h . h + w_x . x + b``, ``[B, K]`` (module docstring)."""
 
     def __init__(self, hidden_size: int, input_size: int, hidden_units: int = 0):
@@ -150,8 +213,16 @@ class BilinearCompatibility(_Discriminative):
                 + self.x_proj(x))
 
 
-class GenerativeCompatibility(nn.Module):
+@register_compatibility("generative")
+class GenerativeCompatibility(ObservationUpdate):
     """log p(o_t | h_t^i) under a pixel-wise (feature-wise) Gaussian decoded from h, ``[B, K]``."""
+
+    @classmethod
+    def from_options(cls, hidden_size: int, input_size: int, obs_shape: tuple[int, ...] | None,
+                     decoder_hidden: tuple[int, ...], hidden_units: int, form: str | None) -> nn.Module:
+        if obs_shape is None:
+            raise ValueError("compatibility 'generative': needs the observation shape (obs_shape)")
+        return cls(hidden_size, obs_shape, decoder_hidden)
 
     def __init__(self, hidden_size: int, obs_shape: tuple[int, ...], decoder_hidden: tuple[int, ...] = (64, 64),
                  min_variance: float = 1e-6):
@@ -171,22 +242,10 @@ class GenerativeCompatibility(nn.Module):
         return ParticleBelief(belief.particles, log_w)
 
 
-COMPATIBILITIES = ("discriminative", "generative")
-"""The observation updates (``model.belief.compatibility``); the discriminative one takes a form of
-:data:`FOBS_FORMS`."""
-
-
 def make_compatibility(kind: str, hidden_size: int, input_size: int, obs_shape: tuple[int, ...] | None = None,
                        decoder_hidden: tuple[int, ...] = (64, 64), hidden_units: int = 0,
                        form: str | None = None) -> nn.Module:
-    """The observation update named ``kind``: 'discriminative' (f_obs on ``x`` of the registered ``form``;
+    """The observation update registered as ``kind``: 'discriminative' (f_obs on ``x`` of the registered ``form``;
     None: 'mlp' with ``hidden_units`` > 0, else 'linear') or 'generative' (p(o | h))."""
-    if kind == "discriminative":
-        form = form or ("mlp" if hidden_units else "linear")
-        check_choice("fobs", form, FOBS_FORMS, error=ValueError)
-        return FOBS_FORMS[form](hidden_size, input_size, hidden_units)
-    if kind == "generative":
-        if obs_shape is None:
-            raise ValueError("compatibility 'generative': needs the observation shape (obs_shape)")
-        return GenerativeCompatibility(hidden_size, obs_shape, decoder_hidden)
-    raise ValueError(f"compatibility: expected one of {', '.join(COMPATIBILITIES)}, got {kind!r}")
+    check_choice("compatibility", kind, COMPATIBILITIES, error=ValueError)
+    return COMPATIBILITIES[kind].from_options(hidden_size, input_size, obs_shape, decoder_hidden, hidden_units, form)
