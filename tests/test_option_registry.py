@@ -25,7 +25,7 @@ def _expected(items: list) -> list[tuple[str, str]]:
 
 
 def _belief(values: list) -> BeliefConfig:
-    options = dict(zip(FIELDS, values))
+    options = dict(zip(FIELDS, values, strict=True))
     return BeliefConfig(**options, fobs_hidden=8 if options["fobs"] == "mlp" else 0)
 
 

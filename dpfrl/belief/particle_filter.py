@@ -29,8 +29,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from dpfrl.belief.compatibility import COMPATIBILITIES, FOBS_FORMS, make_compatibility
+from dpfrl.belief.compatibility import COMPATIBILITIES, FOBS_FORMS, FOBS_MODELS, make_compatibility
 from dpfrl.belief.noise import StepNoise
+from dpfrl.belief.options import unused_in
 from dpfrl.belief.particles import (
     ParticleBelief,
     check_alpha,
@@ -40,12 +41,12 @@ from dpfrl.belief.particles import (
     reset_belief,
     soft_resample,
 )
-from dpfrl.belief.summary import BeliefSummary
+from dpfrl.belief.summary import SUMMARIES, BeliefSummary
 from dpfrl.belief.transition import CELLS, make_transition
 from dpfrl.checks import check_choice, check_int, check_number
 from dpfrl.errors import NonFiniteValueError
 
-__all__ = ["DIAGNOSTICS", "BeliefConfig", "ParticleFilter", "belief_diagnostics"]
+__all__ = ["DIAGNOSTICS", "BeliefConfig", "ParticleFilter", "belief_diagnostics", "unused_options"]
 
 DIAGNOSTICS = ("ess_before_resampling", "particle_spread", "transition_std", "logweight_spread")
 """The names of the belief diagnostics every particle core reports per step (see the module docstring)."""
@@ -142,18 +143,30 @@ class BeliefConfig:
                                  f"{self.compatibility!r}; drop one of the two")
             if coef > 0:
                 raise ValueError(f"model.belief.contrastive_coef={coef!r}: the contrastive loss trains a discriminative "
-                                 f"f_obs (models dpfrl, dpfrl-p1, dpfrl-mean, dpfrl-grumerge), not compatibility "
+                                 f"f_obs (models {', '.join(FOBS_MODELS)}), not compatibility "
                                  f"{self.compatibility!r}")
         if not (isinstance(self.min_std, (int, float)) and math.isfinite(self.min_std) and self.min_std >= 0):
             raise ValueError(f"model.belief.min_std: expected a finite number >= 0, got {self.min_std!r}")
         check_alpha(self.alpha)
         choices = {"cell": CELLS, "activation": ("tanh", "relu"), "fobs_input": ("obs", "obs_action"),
-                   "summary": ("mgf", "mean", "gru"), "mgf_activation": ("exp", "relu"), "mgf_output": ("log", "value"),
+                   "summary": SUMMARIES, "mgf_activation": ("exp", "relu"), "mgf_output": ("log", "value"),
                    "compatibility": COMPATIBILITIES}
         for name, allowed in choices.items():
             check_choice(name, getattr(self, name), allowed, error=ValueError)
         if self.cell == "pflstm" and self.activation != "tanh":
             raise ValueError(f"activation: PF-LSTM uses tanh only, got {self.activation!r}")
+
+
+def unused_options(config: BeliefConfig) -> dict[str, str]:
+    """The ``BeliefConfig`` fields that ``config`` does not use, each with its reason (one short clause): what the
+    picked summary, compatibility and cell (and their own choices) declare they leave unread, and alpha without
+    resampling (dpfrl.belief.options)."""
+    out = unused_in(SUMMARIES, config.summary, config)
+    if not config.resample:
+        out["alpha"] = "alpha applies with resample=true only"
+    out.update(unused_in(COMPATIBILITIES, config.compatibility, config))
+    out.update(unused_in(CELLS, config.cell, config))
+    return out
 
 
 class ParticleFilter(nn.Module):

@@ -34,7 +34,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from dpfrl.belief.particle_filter import BeliefConfig
+from dpfrl.belief.compatibility import CONTRASTIVE_OPTIONS, CONTRASTIVE_REASON
+from dpfrl.belief.compatibility import FOBS_MODELS as FOBS_MODELS  # the models the contrastive loss applies to
+from dpfrl.belief.particle_filter import BeliefConfig, unused_options
 from dpfrl.errors import ConfigError
 from dpfrl.models.config import ModelConfig
 from dpfrl.training.config import TrainConfig
@@ -128,54 +130,27 @@ def apply_model(config: TrainConfig, name: str) -> TrainConfig:
 
 
 # ----- which options apply -----
-_MGF_OPTIONS = ("num_mgf_features", "mgf_activation", "mgf_output", "mgf_batchnorm")
-_CONTRASTIVE_OPTIONS = ("contrastive_coef", "contrastive_detach_particles")
-FOBS_MODELS = ("dpfrl", "dpfrl-p1", "dpfrl-mean", "dpfrl-grumerge")
-"""The named models with a discriminative f_obs (those the contrastive loss applies to)."""
-
-
 def inapplicable_options(model: ModelConfig) -> dict[str, str]:
-    """The ``model.*`` keys this config does not use, each with the reason (one short clause)."""
-    out: dict[str, str] = {}
-    belief_fields = [f.name for f in dataclasses.fields(BeliefConfig) if f.name != "hidden_size"]
-    if model.kind != "dpfrl":
-        reason = "the belief options apply to the dpfrl models only"
-        if model.kind == "dvrl":
-            reason += "; DVRL's own are model.dvrl.*"
-        out.update({f"belief.{f}": reason for f in belief_fields})
-        for f in _CONTRASTIVE_OPTIONS:
-            out[f"belief.{f}"] = ("the contrastive loss trains a discriminative f_obs, which models "
-                                  f"{', '.join(FOBS_MODELS)} have")
+    """The ``model.*`` keys this config does not use, each with the reason (one short clause): the belief options
+    a dpfrl config leaves unused (:func:`dpfrl.belief.particle_filter.unused_options`), and the model kind's."""
+    if model.kind == "dpfrl":
+        out = {f"belief.{f}": reason for f, reason in unused_options(model.belief).items()}
     else:
-        b = model.belief
-        if b.summary != "mgf":
-            out.update({f"belief.{f}": f"MGF options apply to summary 'mgf' only, not {b.summary!r}" for f in _MGF_OPTIONS})
-        elif b.mgf_activation == "relu":
-            out["belief.mgf_output"] = "mgf_output applies to mgf_activation 'exp' only"
-        else:
-            out["belief.mgf_batchnorm"] = "mgf_batchnorm applies to mgf_activation 'relu' only"
-        if not b.resample:
-            out["belief.alpha"] = "alpha applies with resample=true only"
-        if b.compatibility != "discriminative":
-            out["belief.fobs_input"] = "fobs_input applies to compatibility 'discriminative' only"
-            out["belief.fobs_hidden"] = "fobs_hidden applies to compatibility 'discriminative' only"
-            out["belief.fobs"] = "fobs applies to compatibility 'discriminative' only"
-            for f in _CONTRASTIVE_OPTIONS:
-                out[f"belief.{f}"] = (f"the contrastive loss trains a discriminative f_obs, which models "
-                                      f"{', '.join(FOBS_MODELS)} have")
-        else:
-            if b.fobs != "mlp":
-                out["belief.fobs_hidden"] = f"fobs_hidden applies to fobs 'mlp' only, not {b.fobs!r}"
-            if b.contrastive_coef == 0:
-                out["belief.contrastive_detach_particles"] = "contrastive_detach_particles applies with contrastive_coef > 0"
-        if b.cell != "pfgru":
-            out["belief.activation"] = ("activation applies to cell 'pfgru' only (pfgru-authors has ReLU after its "
-                                        "BatchNorm over particle slots)" if b.cell == "pfgru-authors"
-                                        else "activation applies to cell 'pfgru' only")
+        out = _without_belief_options(model.kind)
     if model.kind != "dvrl":
         out.update({f"dvrl.{f.name}": "the dvrl options apply to model dvrl only" for f in dataclasses.fields(model.dvrl)})
     if model.kind == "ff":
         out["action_encoding"] = "the memoryless policy does not read the previous action"
+    return out
+
+
+def _without_belief_options(kind: str) -> dict[str, str]:
+    """Every belief option of a model kind without the particle-filter belief, with its reason."""
+    reason = "the belief options apply to the dpfrl models only"
+    if kind == "dvrl":
+        reason += "; DVRL's own are model.dvrl.*"
+    out = {f"belief.{f.name}": reason for f in dataclasses.fields(BeliefConfig) if f.name != "hidden_size"}
+    out.update({f"belief.{f}": CONTRASTIVE_REASON for f in CONTRASTIVE_OPTIONS})
     return out
 
 
