@@ -1,8 +1,10 @@
-"""Extending dpfrl: a new memory core and a new env family are one class and one registry entry each.
+"""Extending dpfrl: a new memory core, a new belief component and a new env family are one class and one registry
+entry each.
 
 These are the examples of docs/extending.md, run for real: an LSTM core (a copy of the built-in one, as a user
-would write it) registered under its own name with ``register_core`` and
-a toy env family registered with ``register_env``, each trained for a few updates by the ordinary trainer.
+would write it) registered under its own name with ``register_core``, a transition cell registered with
+``register_cell`` and a toy env family registered with ``register_env``, each trained for a few updates by the
+ordinary trainer.
 """
 
 from __future__ import annotations
@@ -17,7 +19,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from torch import nn
 
+from dpfrl.belief.transition import CELLS, PFGRUCell, TransitionCell, register_cell
 from dpfrl.envs.factory import ENV_FAMILIES, make_vec_env, register_env
+from dpfrl.errors import ConfigError
+from dpfrl.experiments.models import check_options
 from dpfrl.models.cores import CORES, Core, CoreOutput, register_core
 from dpfrl.training.config import apply_overrides
 from dpfrl.training.trainer import Trainer
@@ -52,6 +57,18 @@ class LSTMCore(Core):
     def step(self, state, obs_code, action_code, noise, obs=None) -> CoreOutput:
         h, c = self.cell(torch.cat([obs_code, action_code], dim=-1), tuple(state))
         return CoreOutput(LSTMState(h, c), h, torch.ones(h.shape[0], dtype=h.dtype))
+
+
+class ReLUPFGRUCell(PFGRUCell):
+    """PF-GRU with a ReLU candidate always: it reads no ``activation`` option."""
+
+    options = {}  # not PFGRUCell's: this cell does not read activation
+    reasons = {"activation": "activation applies to cell 'pfgru' only (pfgru-relu always uses ReLU)"}
+
+    @classmethod
+    def from_options(cls, input_size: int, hidden_size: int, min_std: float, activation: str = "tanh",
+                     num_particles: int | None = None) -> TransitionCell:
+        return cls(input_size, hidden_size, min_std=min_std, activation="relu")
 
 
 class ParityVecEnv(VectorEnv):
@@ -109,6 +126,13 @@ def lstm_core():
 
 
 @pytest.fixture
+def relu_cell():
+    register_cell("pfgru-relu")(ReLUPFGRUCell)
+    yield
+    CELLS.pop("pfgru-relu")
+
+
+@pytest.fixture
 def parity_env():
     register_env("parity", f"{__name__}:ParityVecEnv")
     yield
@@ -128,10 +152,18 @@ def test_a_registered_core_builds_resumes_and_trains(lstm_core, tmp_path) -> Non
 
 
 def test_an_unregistered_kind_is_refused() -> None:
-    from dpfrl.errors import ConfigError
-
     with pytest.raises(ConfigError, match="model.kind: expected one of"):
         apply_overrides(tiny_config("gru"), {"model.kind": "my-lstm"})
+
+
+def test_a_registered_cell_trains_and_its_options_are_checked(relu_cell, tmp_path) -> None:
+    config = apply_overrides(tiny_config(total_steps=200), {"model.belief.cell": "pfgru-relu"})
+    trainer = Trainer(config, tmp_path / "run", progress=False)
+    assert type(trainer.model.core.filter.transition) is ReLUPFGRUCell
+    assert trainer.train()["status"] == "finished"
+    changed = apply_overrides(config, {"model.belief.activation": "relu"})
+    with pytest.raises(ConfigError, match=r"\(activation applies to cell 'pfgru' only \(pfgru-relu always uses ReLU\)\)"):
+        check_options(config.model, changed.model)
 
 
 def test_a_registered_env_family_trains_with_its_options(parity_env, tmp_path) -> None:
