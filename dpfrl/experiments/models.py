@@ -21,8 +21,9 @@ belief get the default ``BeliefConfig`` (DVRL takes the preset's K into ``model.
 so a saved config never shows settings the model does not use.
 
 **Options that do not apply are errors.** :func:`inapplicable_options` names the model options a config
-does not use (the belief options for gru/ff/dvrl, DVRL's for the others, the MGF options without the MGF
-summary, alpha without resampling, ...); :func:`check_options` raises a one-line ``ConfigError`` when an
+does not use (the belief options for gru/ff/dvrl, DVRL's for the others; for dpfrl, those its belief
+components declare they leave unread, :func:`dpfrl.belief.particle_filter.unused_options`: the MGF options
+without the MGF summary, alpha without resampling, ...); :func:`check_options` raises a one-line ``ConfigError`` when an
 override changed one of them (it compares the config before and after the overrides, so a preset's own
 values never trigger it). The CLI calls it after ``--set`` (:func:`dpfrl.experiments.runspec.resolve_config`).
 """
