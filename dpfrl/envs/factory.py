@@ -16,6 +16,7 @@ natively vectorised and take none (they are also registered as ``gym:dpfrl/...``
 
 from __future__ import annotations
 
+import functools
 import importlib
 import inspect
 from collections.abc import Mapping, Sequence
@@ -150,10 +151,11 @@ def check_gym_id(env_id: str) -> str:
     return bare
 
 
+@functools.lru_cache(maxsize=64)
 def gym_action_space(env_id: str) -> gym.Space | None:
-    """The action space of the Gymnasium env ``env_id`` (``<id>`` or ``module:<id>``), made once with its
-    registered defaults and closed; None when it cannot be made so (the run's own env construction then reports
-    why, in one line)."""
+    """The action space of the Gymnasium env ``env_id`` (``<id>`` or ``module:<id>``), made once per process with
+    its registered defaults and closed; None when it cannot be made so (the run's own env construction then
+    reports why, in one line)."""
     bare = check_gym_id(env_id)
     try:
         env = gym.make(bare)

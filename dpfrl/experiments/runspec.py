@@ -16,7 +16,7 @@ from dpfrl.checks import check_number
 from dpfrl.envs.factory import canonical_env_name, check_gym_id, gym_action_space
 from dpfrl.errors import ConfigError
 from dpfrl.experiments.models import check_options as check_model_options
-from dpfrl.experiments.presets import FAMILY_PRESETS, env_overrides, preset_choice, resolve
+from dpfrl.experiments.presets import env_overrides, preset_choice, resolve
 from dpfrl.training.config import TrainConfig, apply_overrides, merge_overrides
 
 __all__ = ["RunSpec", "resolve_config", "scale_budget", "spec_preset", "spec_preset_choice"]
@@ -57,7 +57,7 @@ def spec_preset_choice(spec: RunSpec) -> tuple[str, str]:
     if spec.env is None:
         raise ConfigError("--preset or --env is required (see `dpfrl presets`)")
     name = canonical_env_name(spec.env)
-    space = gym_action_space(name[4:]) if name.startswith("gym:") and name not in FAMILY_PRESETS else None
+    space = gym_action_space(name[4:]) if name.startswith("gym:") else None
     return preset_choice(name, space)
 
 
