@@ -76,9 +76,14 @@ class ObservationUpdate(DeclaresOptions, nn.Module):
 
     @classmethod
     def from_options(cls, hidden_size: int, input_size: int, obs_shape: tuple[int, ...] | None,
-                     decoder_hidden: tuple[int, ...], hidden_units: int, form: str | None) -> nn.Module:
+                     decoder_hidden: tuple[int, ...], hidden_units: int, form: str | None) -> ObservationUpdate:
         """The update for the belief options (:func:`make_compatibility` names them)."""
         raise NotImplementedError
+
+    def project(self, x: torch.Tensor) -> torch.Tensor | None:
+        """The part of the update that depends on the per-env input alone, ``[..., P]`` (a sequence computes it for
+        all its steps in one matmul and passes it to ``forward`` as ``projected``); None for an update without one."""
+        return None
 
 
 @register_compatibility("discriminative")
@@ -91,7 +96,7 @@ class _Discriminative(ObservationUpdate):
 
     @classmethod
     def from_options(cls, hidden_size: int, input_size: int, obs_shape: tuple[int, ...] | None,
-                     decoder_hidden: tuple[int, ...], hidden_units: int, form: str | None) -> nn.Module:
+                     decoder_hidden: tuple[int, ...], hidden_units: int, form: str | None) -> ObservationUpdate:
         form = form or ("mlp" if hidden_units else "linear")
         check_choice("fobs", form, FOBS_FORMS, error=ValueError)
         return FOBS_FORMS[form](hidden_size, input_size, hidden_units)
@@ -105,16 +110,19 @@ class _Discriminative(ObservationUpdate):
             out["contrastive_detach_particles"] = "contrastive_detach_particles applies with contrastive_coef > 0"
         return out
 
-    def log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor,
+                          projected: torch.Tensor | None = None) -> torch.Tensor:
+        """log f_obs ``[B, K]`` of hidden ``[B, K, H]`` and the per-env input ``x [B, D]`` (or its
+        ``projected = project(x)``, computed ahead)."""
         raise NotImplementedError
 
     def pairwise_log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
     def forward(self, belief: ParticleBelief, hidden: torch.Tensor, x: torch.Tensor,
-                obs: torch.Tensor | None = None) -> ParticleBelief:
+                obs: torch.Tensor | None = None, projected: torch.Tensor | None = None) -> ParticleBelief:
         """Reweight: log w_t = normalise(log w_{t-1} + log f_obs(h_t, x_t))."""
-        log_w = normalise_log_weights(belief.log_weights + self.log_compatibility(hidden, x))
+        log_w = normalise_log_weights(belief.log_weights + self.log_compatibility(hidden, x, projected))
         return ParticleBelief(belief.particles, log_w)
 
 
@@ -158,9 +166,14 @@ class CompatibilityFunction(_FObsForm):
         self.x_proj = DeferredGradLinear(input_size, width)  # gradients batched like the transition's
         self.out = nn.Linear(hidden_units, 1) if hidden_units else None
 
-    def log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """The first layer's x part with its bias, ``[..., width]``."""
+        return self.x_proj(x)
+
+    def log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor,
+                          projected: torch.Tensor | None = None) -> torch.Tensor:
         """log f_obs for hidden ``[B, K, H]`` and per-env input ``x [B, D]``; the x part is shared over K."""
-        pre = self.h_proj(hidden) + self.x_proj(x)[:, None, :]
+        pre = self.h_proj(hidden) + (self.project(x) if projected is None else projected)[:, None, :]
         if self.out is None:
             return _at_least_fp32(pre.squeeze(-1))  # log-weights stay fp32 under autocast
         return _at_least_fp32(self.out(torch.relu(pre)).squeeze(-1))
@@ -201,10 +214,15 @@ class BilinearCompatibility(_FObsForm):
         """W ``[H, D]`` of the bilinear term."""
         return self.x_map.weight
 
-    def log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """``[W x, w_x . x + b]``, ``[..., H + 1]``."""
+        return torch.cat([self.x_map(x), self.x_proj(x)], dim=-1)
+
+    def log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor,
+                          projected: torch.Tensor | None = None) -> torch.Tensor:
         """log f_obs for hidden ``[B, K, H]`` and per-env input ``x [B, D]``; ``W x`` is computed once per env."""
-        return _at_least_fp32(torch.einsum("bkh,bh->bk", hidden, self.x_map(x)) + self.h_proj(hidden).squeeze(-1)
-                              + self.x_proj(x))
+        wx, bx = (self.project(x) if projected is None else projected).split([hidden.shape[-1], 1], dim=-1)
+        return _at_least_fp32(torch.einsum("bkh,bh->bk", hidden, wx) + self.h_proj(hidden).squeeze(-1) + bx)
 
     def pairwise_log_compatibility(self, hidden: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """log f_obs of every particle set ``hidden [N, K, H]`` with each of its candidates ``x [N, M, D]``,
@@ -219,7 +237,7 @@ class GenerativeCompatibility(ObservationUpdate):
 
     @classmethod
     def from_options(cls, hidden_size: int, input_size: int, obs_shape: tuple[int, ...] | None,
-                     decoder_hidden: tuple[int, ...], hidden_units: int, form: str | None) -> nn.Module:
+                     decoder_hidden: tuple[int, ...], hidden_units: int, form: str | None) -> ObservationUpdate:
         if obs_shape is None:
             raise ValueError("compatibility 'generative': needs the observation shape (obs_shape)")
         return cls(hidden_size, obs_shape, decoder_hidden)
@@ -234,7 +252,7 @@ class GenerativeCompatibility(ObservationUpdate):
         return self.decoder.log_likelihood(hidden, obs)
 
     def forward(self, belief: ParticleBelief, hidden: torch.Tensor, x: torch.Tensor | None = None,
-                obs: torch.Tensor | None = None) -> ParticleBelief:
+                obs: torch.Tensor | None = None, projected: torch.Tensor | None = None) -> ParticleBelief:
         """Reweight: log w_t = normalise(log w_{t-1} + log p(o_t | h_t))."""
         if obs is None:
             raise ValueError("obs: the generative observation model needs the raw observation, got None")
@@ -244,7 +262,7 @@ class GenerativeCompatibility(ObservationUpdate):
 
 def make_compatibility(kind: str, hidden_size: int, input_size: int, obs_shape: tuple[int, ...] | None = None,
                        decoder_hidden: tuple[int, ...] = (64, 64), hidden_units: int = 0,
-                       form: str | None = None) -> nn.Module:
+                       form: str | None = None) -> ObservationUpdate:
     """The observation update registered as ``kind``: 'discriminative' (f_obs on ``x`` of the registered ``form``;
     None: 'mlp' with ``hidden_units`` > 0, else 'linear') or 'generative' (p(o | h))."""
     check_choice("compatibility", kind, COMPATIBILITIES, error=ValueError)

@@ -44,7 +44,8 @@ from dpfrl.belief.particles import (
 from dpfrl.belief.summary import SUMMARIES, BeliefSummary
 from dpfrl.belief.transition import CELLS, make_transition
 from dpfrl.checks import check_choice, check_int, check_number
-from dpfrl.errors import NonFiniteValueError
+from dpfrl.errors import ConfigError, NonFiniteValueError
+from dpfrl.perf.compiled import BELIEF_COMPILE, compile_function, compiler_missing
 
 __all__ = ["DIAGNOSTICS", "BeliefConfig", "ParticleFilter", "belief_diagnostics", "unused_options"]
 
@@ -120,6 +121,10 @@ class BeliefConfig:
     """BatchNorm over MGF features before the ReLU (generalised MGF only)."""
     check_finite: bool = True
     """Raise ValueError on non-finite inputs to a belief step (costs one device sync per step)."""
+    compile: str = "off"
+    """Run each belief step compiled by ``torch.compile`` (dpfrl.perf.compiled): 'off' (eager), 'on' (a missing
+    compiler is an error) or 'auto' (compiled where a compiler is found). The same function, rounded differently;
+    the first steps of each shape pay the compile time. Beyond the paper."""
 
     def __post_init__(self) -> None:
         for name in ("hidden_size", "num_particles", "num_mgf_features"):
@@ -150,9 +155,12 @@ class BeliefConfig:
         check_alpha(self.alpha)
         choices = {"cell": CELLS, "activation": ("tanh", "relu"), "fobs_input": ("obs", "obs_action"),
                    "summary": SUMMARIES, "mgf_activation": ("exp", "relu"), "mgf_output": ("log", "value"),
-                   "compatibility": COMPATIBILITIES}
+                   "compatibility": COMPATIBILITIES, "compile": BELIEF_COMPILE}
         for name, allowed in choices.items():
             check_choice(name, getattr(self, name), allowed, error=ValueError)
+        if self.compile == "on" and compiler_missing("cpu") and compiler_missing("cuda"):
+            raise ValueError(f"model.belief.compile=on: {compiler_missing('cpu')}; install one or set "
+                             "model.belief.compile=auto (eager where none is found) or off")
         if self.cell == "pflstm" and self.activation != "tanh":
             raise ValueError(f"activation: PF-LSTM uses tanh only, got {self.activation!r}")
 
@@ -253,20 +261,44 @@ class ParticleFilter(nn.Module):
         if noise is None:
             noise = self.draw_noise(belief.num_envs, belief.particles, generator)
         x = torch.cat([obs_code, action_code], dim=-1)
-        belief, features, diagnostics, aux = self._update(belief, x, obs_code, noise, obs, None, True)
+        update = self._update_function(x.device)
+        projected = None
+        if update is not self._update:  # the deferred-gradient layers run outside the compiled graph
+            projected = (self.transition.project(x), self.compatibility.project(self._fobs_input(x, obs_code)))
+        belief, features, diagnostics, aux = update(belief, x, obs_code, noise, obs, projected, True)
         assert diagnostics is not None
         return belief, features, diagnostics, aux
 
+    def _update_function(self, device: torch.device):
+        """:meth:`_update`, compiled when ``config.compile`` asks for it (built at the first step)."""
+        if self.config.compile == "off":
+            return self._update
+        compiled = self.__dict__.get("_compiled_update")
+        if compiled is None:
+            missing = compiler_missing(device)
+            if missing is not None and self.config.compile == "on":
+                raise ConfigError(f"model.belief.compile=on: {missing}; install one or set model.belief.compile=off")
+            compiled = self._update if missing is not None else compile_function(self._update)
+            self.__dict__["_compiled_update"] = compiled
+        return compiled
+
+    def _fobs_input(self, x: torch.Tensor, obs_code: torch.Tensor) -> torch.Tensor:
+        return x if self.config.fobs_input == "obs_action" else obs_code
+
     def _update(self, belief: ParticleBelief, x: torch.Tensor, obs_code: torch.Tensor, noise: StepNoise,
-                obs: torch.Tensor | None, projected: torch.Tensor | None, diagnose: bool):
-        """Algorithm 1's step on ``x = [obs_code, action_code]`` (``projected``: the transition's projection of
-        ``x``, when computed ahead); the diagnostics only when ``diagnose``."""
-        ahead = {} if projected is None else {"projected": projected}
+                obs: torch.Tensor | None, projected: tuple[torch.Tensor | None, torch.Tensor | None] | None,
+                diagnose: bool):
+        """Algorithm 1's step on ``x = [obs_code, action_code]`` (``projected``: the transition's and the
+        observation update's projections of their inputs, when computed ahead); the diagnostics only when
+        ``diagnose``."""
+        trans_ahead, fobs_ahead = (None, None) if projected is None else projected
+        ahead = {} if trans_ahead is None else {"projected": trans_ahead}
         particles, std = self.transition(belief.particles, x, noise=noise.transition, return_std=True, **ahead)
-        fobs_x = x if self.config.fobs_input == "obs_action" else obs_code
+        fobs_x = self._fobs_input(x, obs_code)
         hidden = self.transition.hidden(particles)
         prior_log_weights = belief.log_weights
-        belief = self.compatibility(ParticleBelief(particles, prior_log_weights), hidden, fobs_x, obs)
+        fobs_kw = {} if fobs_ahead is None else {"projected": fobs_ahead}
+        belief = self.compatibility(ParticleBelief(particles, prior_log_weights), hidden, fobs_x, obs, **fobs_kw)
         diagnostics = None
         if diagnose:
             diagnostics = belief_diagnostics(hidden, belief.log_weights, belief.log_weights - prior_log_weights, std)
@@ -290,15 +322,22 @@ class ParticleFilter(nn.Module):
                 if not bool(torch.isfinite(value).all()):
                     raise NonFiniteValueError(f"{name}: expected finite values, got NaN or inf")
         x = torch.cat([obs_codes, action_codes], dim=-1)
-        projected = self.transition.project(x)
         features, log_weights, steps_aux = [], [], []
         resets = episode_starts.any(dim=1).tolist()  # one sync: the steps at which some env starts an episode
-        for t in range(x.shape[0]):
+        # unbind, not x[t]: the backward of T unbound views is one stack, of T selects T full-size zero tensors
+        steps = x.shape[0]
+        xs, obs_steps = x.unbind(0), obs_codes.unbind(0)
+        trans_ahead, fobs_ahead = self.transition.project(x), self.compatibility.project(self._fobs_input(x, obs_codes))
+        projected_steps = list(zip(*(p.unbind(0) if p is not None else (None,) * steps
+                                     for p in (trans_ahead, fobs_ahead)), strict=True))
+        raw_steps = obs.unbind(0) if obs is not None else (None,) * steps
+        noise_steps = [StepNoise(e, u) for e, u in zip(noise.transition.unbind(0), noise.uniforms.unbind(0), strict=True)]
+        update = self._update_function(x.device)
+        for t in range(steps):
             if resets[t]:
                 belief = reset_belief(belief, episode_starts[t])
-            obs_t = obs[t] if obs is not None else None
-            ahead = projected[t] if projected is not None else None
-            belief, feat, _, step_aux = self._update(belief, x[t], obs_codes[t], noise.at(t), obs_t, ahead, False)
+            belief, feat, _, step_aux = update(belief, xs[t], obs_steps[t], noise_steps[t], raw_steps[t],
+                                                     projected_steps[t], False)
             features.append(feat)
             log_weights.append(belief.log_weights)
             steps_aux.append(step_aux)

@@ -169,15 +169,15 @@ class _Breakdown:
 
 
 class _Variant:
-    """One model at one precision: its trainer and its three measured phases."""
+    """One model with its variant's settings (a precision, one value of a varied key): its trainer and its three
+    measured phases."""
 
-    def __init__(self, preset: str, kind: str, precision: str | None, overrides: Mapping[str, Any], root: Path,
-                 profile: bool):
+    def __init__(self, preset: str, kind: str, extra: Mapping[str, Any], overrides: Mapping[str, Any], root: Path,
+                 profile: bool, name: str):
         from dpfrl.training.trainer import Trainer
 
-        extra = {"precision": precision} if precision else {}
         self.config = apply_overrides(resolve(preset, kind), merge_overrides(overrides, extra))
-        self.trainer = Trainer(self.config, root / f"{kind}-{precision}", progress=False)
+        self.trainer = Trainer(self.config, root / name.replace("@", "-").replace("=", "-"), progress=False)
         self.breakdown = _Breakdown(self.trainer) if profile else None
         end_to_end = _end_to_end(self.trainer)
         if self.breakdown is not None:
@@ -223,19 +223,32 @@ def bench_model(preset: str, kind: str, seconds: float, overrides: Mapping[str, 
     return run_bench(preset, [kind], seconds, overrides, rounds)["results"][kind]
 
 
+def _variant_settings(precisions: list[str] | None,
+                      vary: tuple[str, list[Any]] | None) -> list[tuple[str, dict[str, Any]]]:
+    """(name suffix, overrides) of every variant of one model: each precision times each value of the varied key."""
+    out: list[tuple[str, dict[str, Any]]] = [("", {})]
+    if precisions:
+        out = [(f"@{p}", {"precision": p}) for p in precisions]
+    if vary is not None:
+        key, values = vary
+        out = [(f"{suffix}@{key}={value}", {**extra, key: value}) for suffix, extra in out for value in values]
+    return out
+
+
 def run_bench(preset: str, models: list[str], seconds: float, overrides: Mapping[str, Any], rounds: int = 1,
-              precisions: list[str] | None = None, profile: bool = False) -> dict[str, Any]:
-    """Measure every model kind in ``models`` on ``preset`` (at each of ``precisions``; None: the config's);
-    returns a JSON-ready dict. Every variant (model x precision) is built first; then each round runs every
-    variant's three phases in turn, ``seconds / rounds`` each, so that the variants' figures are side by side
-    on a machine whose speed drifts. ``profile`` adds each variant's end-to-end time breakdown
-    (:class:`_Breakdown`). Results are keyed by model, or ``model@precision`` with ``precisions``."""
+              precisions: list[str] | None = None, profile: bool = False,
+              vary: tuple[str, list[Any]] | None = None) -> dict[str, Any]:
+    """Measure every model kind in ``models`` on ``preset`` (at each of ``precisions``; None: the config's; and at
+    each value of ``vary = (key, values)``, a config key); returns a JSON-ready dict. Every variant is built
+    first; then each round runs every variant's three phases in turn, ``seconds / rounds`` each, so that the
+    variants' figures are side by side on a machine whose speed drifts. ``profile`` adds each variant's end-to-end
+    time breakdown (:class:`_Breakdown`). Results are keyed by model, ``model@precision`` with ``precisions``,
+    and ``...@key=value`` with ``vary``."""
     check_number("seconds", seconds, lambda v: v > 0, expected="a finite number > 0")
     check_int("rounds", rounds, 1)
-    keys = [(kind, None) for kind in models] if not precisions else [(k, p) for k in models for p in precisions]
+    keys = [(k + suffix, k, extra) for k in models for suffix, extra in _variant_settings(precisions, vary)]
     with tempfile.TemporaryDirectory() as tmp:
-        variants = {(f"{k}@{p}" if p else k): _Variant(preset, k, p, overrides, Path(tmp), profile)
-                    for k, p in keys}
+        variants = {name: _Variant(preset, k, extra, overrides, Path(tmp), profile, name) for name, k, extra in keys}
         for _ in range(rounds):
             for variant in variants.values():
                 for phase in variant.phases.values():

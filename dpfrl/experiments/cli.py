@@ -141,6 +141,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="env-only, policy-only and end-to-end take turns in this many rounds (default 3)")
     b.add_argument("--precisions", help="comma-separated precisions to measure side by side (e.g. fp32,bf16); "
                                         "default: the config's")
+    b.add_argument("--vary", metavar="KEY=V1,V2",
+                   help="measure each value of one config key side by side (e.g. model.belief.compile=off,on)")
     b.add_argument("--profile", action="store_true",
                    help="also split each end-to-end update's time into env, acting, update forward, backward and "
                         "optimiser (a table on stderr, and in the JSON)")
@@ -292,9 +294,15 @@ def cmd_bench(args) -> int:
     for precision in precisions or []:
         if precision not in PRECISIONS:
             raise ConfigError(f"--precisions: expected values of {', '.join(PRECISIONS)}, got {precision!r}")
+    vary = None
+    if args.vary is not None:
+        key, sep, values = args.vary.partition("=")
+        if not sep or not key or not values:
+            raise ConfigError(f"--vary: expected KEY=V1,V2 (e.g. model.belief.compile=off,on), got {args.vary!r}")
+        vary = (key, [parse_override_flags([f"{key}={v}"])[key] for v in values.split(",") if v])
     result = run_bench(args.preset, [m for m in args.models.split(",") if m], args.seconds,
                        parse_override_flags(args.overrides),
-                       args.rounds, precisions, args.profile)
+                       args.rounds, precisions, args.profile, vary)
     text = json.dumps(result, indent=2)
     print(text)
     if args.profile:
