@@ -4,7 +4,7 @@
 (:mod:`dpfrl.experiments.api`, imported on first use so that ``import dpfrl`` stays light).
 """
 
-__version__ = "0.1.0"  # the one place the version is written; pyproject.toml reads it
+__version__ = "0.1.0"  # pyproject.toml reads it; CITATION.cff repeats it (tests/test_project_files.py)
 
 __all__ = ["Policy", "Run", "load", "train"]
 
