@@ -262,7 +262,7 @@ def train(env: Any, model: str = "dpfrl", algo: str | None = None, total_steps: 
         (``"CartPoleNoVel-v1"``, ``"module:EnvId"``, ``"gym:<id>"``), ``"popgym:<Name>"``, a callable returning a
         ``gymnasium.Env``, or a Sync/AsyncVectorEnv used as a recipe (see the module docstring).
     model : str
-        A named model (``dpfrl models``): ``"dpfrl"``, ``"gru"``, ``"dvrl"``, ``"ff"``, or an ablation.
+        A named model (``dpfrl models``): ``"dpfrl"``, ``"gru"``, ``"lstm"``, ``"dvrl"``, ``"ff"``, or an ablation.
     algo : str, optional
         ``"a2c"`` or ``"ppo"``; None keeps the preset's algorithm.
     total_steps : int, optional
