@@ -68,3 +68,11 @@ def test_relative_links_resolve(page: Path) -> None:
         assert target.exists(), f"{page.relative_to(ROOT)}: {link} points at nothing"
         if fragment and target.suffix == ".md":
             assert fragment in _anchors(target), f"{page.relative_to(ROOT)}: {link}: no such heading"
+
+
+def test_docs_contents_page_links_every_page() -> None:
+    contents = (ROOT / "docs" / "README.md").read_text()
+    linked = {link.partition("#")[0] for link in re.findall(r"\]\(([^)\s]+)\)", contents)}
+    pages = {p.name for p in (ROOT / "docs").glob("*.md")} - {"README.md"}
+    folders = {f"{p.parent.name}/README.md" for p in (ROOT / "docs").glob("*/README.md")}
+    assert pages | folders <= linked, f"not in docs/README.md: {sorted((pages | folders) - linked)}"
