@@ -1,5 +1,7 @@
 """Config validation and overrides: one clear error per bad key or value."""
 
+import dataclasses
+
 import pytest
 
 from dpfrl.errors import ConfigError
@@ -109,3 +111,11 @@ def test_configs_are_leaves_checked_at_registry_lookup():
         TrainConfig(model=model)
     with pytest.raises(ConfigError, match=r"^algo.name: expected one of a2c, ppo, got 'dqn'$"):
         TrainConfig(algo=algo)
+
+
+def test_belief_hidden_size_is_the_model_hidden_size_in_the_config_itself():
+    from dpfrl.models.config import ModelConfig
+
+    model = ModelConfig(hidden_size=32)
+    assert model.belief.hidden_size == 32  # what --print-config and config.json show is what is built
+    assert dataclasses.replace(model, hidden_size=48).belief.hidden_size == 48

@@ -7,6 +7,7 @@ Whether ``ModelConfig.kind`` names a registered core is checked where the core i
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -100,7 +101,7 @@ class ModelConfig:
     """Normalise 1-D floating-point Box observations by their running mean and std (kept in the model and its
     checkpoint; updated by the trainer after each rollout's update); other observation spaces are left as they are."""
     belief: BeliefConfig = field(default_factory=BeliefConfig)
-    """The particle-filter belief (DPFRL only); its hidden_size is taken from ``hidden_size``."""
+    """The particle-filter belief (DPFRL only); its hidden_size is ``hidden_size`` (set here, once)."""
     dvrl: DVRLConfig = field(default_factory=DVRLConfig)
     """DVRL's own settings (DVRL only): K, the latent size, resampling."""
 
@@ -108,6 +109,8 @@ class ModelConfig:
         for name, low in (("hidden_size", 1), ("action_encoding", 1), ("head_hidden", 0), ("image_size", 0),
                           ("gsde_sample_freq", 0)):
             check_int(f"model.{name}", getattr(self, name), low, error=ValueError)
+        if isinstance(self.belief, BeliefConfig) and self.belief.hidden_size != self.hidden_size:
+            object.__setattr__(self, "belief", dataclasses.replace(self.belief, hidden_size=self.hidden_size))
         sizes = self.obs_hidden
         if not isinstance(sizes, (tuple, list)) or not sizes or not all(is_int(v) and v >= 1 for v in sizes):
             shown = list(sizes) if isinstance(sizes, tuple) else sizes

@@ -22,7 +22,6 @@ segments between episode starts (:func:`fused_rnn`), equal to the step loop up t
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import torch
@@ -152,8 +151,7 @@ class ParticleCore(Core):
 
     @classmethod
     def from_config(cls, config: ModelConfig, inputs: CoreInputs) -> ParticleCore:
-        belief = dataclasses.replace(config.belief, hidden_size=config.hidden_size)
-        return cls(belief, inputs.obs_size, inputs.action_size, inputs.obs_shape, inputs.decoder_hidden)
+        return cls(config.belief, inputs.obs_size, inputs.action_size, inputs.obs_shape, inputs.decoder_hidden)
 
     def initial_state(self, num_envs: int) -> ParticleBelief:
         return self.filter.initial_belief(num_envs)
