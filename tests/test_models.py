@@ -63,7 +63,7 @@ def test_models_are_configurations_of_the_shared_parts():
         assert m[name].model == dataclasses.replace(base.model, belief=dataclasses.replace(base.model.belief, **change))
         assert m[name].algo == base.algo
     for name in ("gru", "ff", "dvrl"):
-        assert m[name].model.kind == name and m[name].model.belief == BeliefConfig()
+        assert m[name].model.kind == name and m[name].model.belief == BeliefConfig(hidden_size=m[name].model.hidden_size)
         assert dataclasses.replace(m[name].model, kind="dpfrl", belief=base.model.belief, dvrl=base.model.dvrl) == base.model
     # DVRL: the preset's K (paper: same K as DPFRL), its A2C learning rate 2e-4 (paper appendix)
     assert m["dvrl"].model.dvrl.num_particles == 30 and m["dvrl"].algo.lr == 2e-4
