@@ -21,7 +21,8 @@ belief get the default ``BeliefConfig`` (DVRL takes the preset's K into ``model.
 so a saved config never shows settings the model does not use.
 
 **Options that do not apply are errors.** :func:`inapplicable_options` names the model options a config
-does not use (the belief options for gru/ff/dvrl, DVRL's for the others; for dpfrl, those its belief
+does not use, as each core class declares them beside its code (``Core.unused_options``: the belief options
+for gru/lstm/ff/dvrl, DVRL's for the others, the previous-action encoding for ff; for dpfrl, those its belief
 components declare they leave unread, :func:`dpfrl.belief.particle_filter.unused_options`: the MGF options
 without the MGF summary, alpha without resampling, ...); :func:`check_options` raises a one-line ``ConfigError`` when an
 override changed one of them (it compares the config before and after the overrides, so a preset's own
@@ -35,11 +36,11 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from dpfrl.belief.compatibility import CONTRASTIVE_OPTIONS, CONTRASTIVE_REASON
 from dpfrl.belief.compatibility import FOBS_MODELS as FOBS_MODELS  # the models the contrastive loss applies to
-from dpfrl.belief.particle_filter import BeliefConfig, unused_options
+from dpfrl.belief.particle_filter import BeliefConfig
 from dpfrl.errors import ConfigError
 from dpfrl.models.config import ModelConfig
+from dpfrl.models.cores import get_core  # importing dpfrl.models registers every core kind, dvrl included
 from dpfrl.training.config import TrainConfig
 
 __all__ = ["MODELS", "ModelEntry", "apply_model", "check_options", "get_model", "inapplicable_options", "name_of"]
@@ -132,27 +133,9 @@ def apply_model(config: TrainConfig, name: str) -> TrainConfig:
 
 # ----- which options apply -----
 def inapplicable_options(model: ModelConfig) -> dict[str, str]:
-    """The ``model.*`` keys this config does not use, each with the reason (one short clause): the belief options
-    a dpfrl config leaves unused (:func:`dpfrl.belief.particle_filter.unused_options`), and the model kind's."""
-    if model.kind == "dpfrl":
-        out = {f"belief.{f}": reason for f, reason in unused_options(model.belief).items()}
-    else:
-        out = _without_belief_options(model.kind)
-    if model.kind != "dvrl":
-        out.update({f"dvrl.{f.name}": "the dvrl options apply to model dvrl only" for f in dataclasses.fields(model.dvrl)})
-    if model.kind == "ff":
-        out["action_encoding"] = "the memoryless policy does not read the previous action"
-    return out
-
-
-def _without_belief_options(kind: str) -> dict[str, str]:
-    """Every belief option of a model kind without the particle-filter belief, with its reason."""
-    reason = "the belief options apply to the dpfrl models only"
-    if kind == "dvrl":
-        reason += "; DVRL's own are model.dvrl.*"
-    out = {f"belief.{f.name}": reason for f in dataclasses.fields(BeliefConfig) if f.name != "hidden_size"}
-    out.update({f"belief.{f}": CONTRASTIVE_REASON for f in CONTRASTIVE_OPTIONS})
-    return out
+    """The ``model.*`` keys this config does not use, each with the reason (one short clause), as the model kind's
+    core declares them (``Core.unused_options``; for dpfrl, from the belief's own parts)."""
+    return get_core(model.kind).unused_options(model)
 
 
 def check_options(before: ModelConfig, after: ModelConfig) -> None:

@@ -22,13 +22,16 @@ segments between episode starts (:func:`fused_rnn`), equal to the step loop up t
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import torch
 from torch import nn
 
+from dpfrl.belief.compatibility import CONTRASTIVE_OPTIONS, CONTRASTIVE_REASON
 from dpfrl.belief.noise import StepNoise
 from dpfrl.belief.particle_filter import BeliefConfig, ParticleFilter
+from dpfrl.belief.particle_filter import unused_options as unused_belief_options
 from dpfrl.belief.particles import ParticleBelief, reset_belief
 from dpfrl.checks import check_choice
 from dpfrl.models.config import ModelConfig
@@ -77,6 +80,18 @@ class Core(nn.Module):
         """The core that ``config`` (a ``ModelConfig`` of this core's kind) describes."""
         raise NotImplementedError
 
+    belief_reason: str = "the belief options apply to the dpfrl models only"
+    """Why the particle-filter belief options (``model.belief.*``) do not apply to this core."""
+
+    @classmethod
+    def unused_options(cls, config: ModelConfig) -> dict[str, str]:
+        """The ``model.*`` keys (below ``model.``) that this core leaves unread in ``config``, each with its reason
+        (one short clause): by default every belief option and every DVRL option."""
+        out = {f"belief.{f.name}": cls.belief_reason for f in dataclasses.fields(config.belief) if f.name != "hidden_size"}
+        out.update({f"belief.{f}": CONTRASTIVE_REASON for f in CONTRASTIVE_OPTIONS})
+        out.update(_dvrl_unused(config))
+        return out
+
     def draw_noise(self, num_envs: int, like: torch.Tensor, generator: torch.Generator | None) -> StepNoise | None:
         return None
 
@@ -110,6 +125,10 @@ class Core(nn.Module):
         encoding = torch.stack(encodings) if encodings else None
         return CoreSequence(state, torch.stack([o.features for o in outs]), torch.stack([o.ess for o in outs]),
                             encoding, _stack_dicts([o.diagnostics for o in outs]), _stack_dicts([o.aux for o in outs]))
+
+
+def _dvrl_unused(config: ModelConfig) -> dict[str, str]:
+    return {f"dvrl.{f.name}": "the dvrl options apply to model dvrl only" for f in dataclasses.fields(config.dvrl)}
 
 
 def _stack_dicts(steps: list[dict[str, torch.Tensor] | None]) -> dict[str, torch.Tensor] | None:
@@ -148,6 +167,13 @@ class ParticleCore(Core):
         self.filter = ParticleFilter(config, obs_size, action_size, obs_shape=obs_shape, decoder_hidden=decoder_hidden)
         self.feature_size = self.filter.feature_size
         self.num_particles = config.num_particles
+
+    @classmethod
+    def unused_options(cls, config: ModelConfig) -> dict[str, str]:
+        """The belief options the belief's own parts leave unread (dpfrl.belief.particle_filter.unused_options),
+        and every DVRL option."""
+        return {**{f"belief.{f}": reason for f, reason in unused_belief_options(config.belief).items()},
+                **_dvrl_unused(config)}
 
     @classmethod
     def from_config(cls, config: ModelConfig, inputs: CoreInputs) -> ParticleCore:
@@ -262,6 +288,11 @@ class FeedForwardCore(Core):
         super().__init__()
         self.feature_size = obs_size
         self.register_buffer("_ref", torch.zeros(()))
+
+    @classmethod
+    def unused_options(cls, config: ModelConfig) -> dict[str, str]:
+        return {**super().unused_options(config),
+                "action_encoding": "the memoryless policy does not read the previous action"}
 
     @classmethod
     def from_config(cls, config: ModelConfig, inputs: CoreInputs) -> FeedForwardCore:

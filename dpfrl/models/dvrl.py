@@ -106,6 +106,14 @@ class DVRLCore(Core):
         self.summary = BeliefSummary("gru", h, input_size=2 * h)
         self.feature_size = h
 
+    belief_reason = "the belief options apply to the dpfrl models only; DVRL's own are model.dvrl.*"
+
+    @classmethod
+    def unused_options(cls, config) -> dict[str, str]:
+        """Every belief option (DVRL has its own, ``model.dvrl.*``)."""
+        out = super().unused_options(config)
+        return {k: v for k, v in out.items() if not k.startswith("dvrl.")}
+
     @classmethod
     def from_config(cls, config, inputs: CoreInputs) -> DVRLCore:
         return cls(config.dvrl, config.hidden_size, inputs.obs_size, inputs.action_size, inputs.obs_shape,
