@@ -10,7 +10,8 @@ Ours: ``dpfrl.train(env, model, total_steps=--steps, seed)`` with the env's defa
 CartPoleNoVel's discrete actions, ``generic-continuous`` for the Box actions of PendulumNoVel and
 MountainCarContinuousNoVel), then the same
 evaluation protocol as the peer's below (``--eval-episodes`` deterministic episodes with fresh beliefs, on an
-env seeded apart from training: our evaluation seed 12345), with training and evaluation wall-clock.
+env seeded apart from training: our evaluation seed 12345), with training and evaluation wall-clock, and the
+training's process CPU time (less sensitive to other processes on a shared machine).
 ``--set KEY=VALUE`` (repeatable, VALUE in JSON as for ``dpfrl train --set``) changes the preset for our models
 only, e.g. ``--set algo.gamma=0.98``.
 
@@ -141,7 +142,7 @@ def evaluate(model, env, episodes: int) -> list[float]:
 def run_recurrent_ppo(env_id: str, seed: int, total_steps: int, eval_episodes: int = 20, threads: int = 1) -> dict:
     """Train RecurrentPPO (zoo ppo_lstm settings) on ``env_id`` for ``total_steps`` env steps, then evaluate it.
 
-    Returns ``{"env", "seed", "steps", "eval_mean", "eval_std", "eval_returns", "train_seconds", "eval_seconds"}``
+    Returns ``{"env", "seed", "steps", "eval_mean", "eval_std", "eval_returns", "train_seconds", "train_cpu_seconds", "eval_seconds"}``
     (``steps``: env steps actually taken, whole rollouts; returns are raw episode returns).
     """
     import torch
@@ -154,9 +155,9 @@ def run_recurrent_ppo(env_id: str, seed: int, total_steps: int, eval_episodes: i
     kwargs = algorithm_kwargs(env_id)
     train_env = _make_envs(env_id, spec["n_envs"], seed, kwargs["gamma"], spec["normalize"])
     model = RecurrentPPO(spec["policy"], train_env, seed=seed, device="cpu", verbose=0, **kwargs)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=total_steps)
-    train_seconds = time.perf_counter() - start
+    train_seconds, train_cpu = time.perf_counter() - start, time.process_time() - cpu_start
     eval_env = _make_envs(env_id, 1, seed + EVAL_SEED_OFFSET, kwargs["gamma"], spec["normalize"], train_env)
     start = time.perf_counter()
     returns = evaluate(model, eval_env, eval_episodes)
@@ -166,7 +167,7 @@ def run_recurrent_ppo(env_id: str, seed: int, total_steps: int, eval_episodes: i
     return {
         "env": env_id, "seed": seed, "steps": int(model.num_timesteps), "eval_mean": float(np.mean(returns)),
         "eval_std": float(np.std(returns)), "eval_returns": returns, "train_seconds": round(train_seconds, 2),
-        "eval_seconds": round(eval_seconds, 2),
+        "train_cpu_seconds": round(train_cpu, 2), "eval_seconds": round(eval_seconds, 2),
     }
 
 
@@ -179,28 +180,31 @@ def run_ours(env_id: str, model: str, seed: int, total_steps: int, eval_episodes
     import dpfrl
 
     with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         run = dpfrl.train(env_id, model=model, total_steps=total_steps, seed=seed, run_dir=Path(tmp) / "run",
                           torch_threads=threads, eval_episodes=0, preset=preset,
                           **{key.replace(".", "__"): value for key, value in (overrides or {}).items()})
-        train_seconds = time.perf_counter() - start
+        train_seconds, train_cpu = time.perf_counter() - start, time.process_time() - cpu_start
         start = time.perf_counter()
         result = run.evaluate(episodes=eval_episodes)
         eval_seconds = time.perf_counter() - start
     return {"model": model, "env": env_id, "seed": seed, "steps": int(run.summary["step"]), "eval_mean": result["mean"],
             "eval_std": result["std"], "eval_returns": result["returns"], "train_seconds": round(train_seconds, 2),
-            "eval_seconds": round(eval_seconds, 2)}
+            "train_cpu_seconds": round(train_cpu, 2), "eval_seconds": round(eval_seconds, 2)}
 
 
 def _by_model(runs: list[dict]) -> dict:
-    """Per model: mean over seeds of the evaluation mean, its standard error over seeds, and the mean wall-clock."""
+    """Per model: mean over seeds of the evaluation mean, its standard error over seeds, and the mean wall-clock and
+    CPU time of training."""
     out = {}
     for model in dict.fromkeys(r["model"] for r in runs):
         means = np.array([r["eval_mean"] for r in runs if r["model"] == model])
         seconds = [r["train_seconds"] for r in runs if r["model"] == model]
+        cpu = [r["train_cpu_seconds"] for r in runs if r["model"] == model]
         out[model] = {"seeds": len(means), "eval_mean": float(means.mean()),
                       "eval_se": float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) > 1 else None,
-                      "per_seed": means.tolist(), "train_seconds_mean": float(np.mean(seconds))}
+                      "per_seed": means.tolist(), "train_seconds_mean": float(np.mean(seconds)),
+                      "train_cpu_seconds_mean": float(np.mean(cpu))}
     return out
 
 
