@@ -49,7 +49,7 @@ def test_compiled_sequence_equals_eager_with_gradients(fobs):
     assert got[2].keys() == want[2].keys() and len(want[2]) > 5
     for name in want[2]:
         torch.testing.assert_close(got[2][name], want[2][name], rtol=1e-4, atol=1e-5, msg=name)
-    assert comp.__dict__["_compiled_update"] is not comp._update  # it did compile
+    assert comp._compiled_update(torch.device("cpu")) is not None and eager._compiled_update(torch.device("cpu")) is None
 
 
 @needs_compiler
@@ -81,7 +81,7 @@ def test_compile_on_without_a_compiler_is_refused_in_one_line(monkeypatch):
     assert "\n" not in str(err.value)
     # auto falls back to the eager step, and says nothing
     pf = ParticleFilter(BeliefConfig(hidden_size=8, num_particles=4, num_mgf_features=6, compile="auto"), 5, 3)
-    assert pf._update_function(torch.device("cpu")) == pf._update
+    assert pf._compiled_update(torch.device("cpu")) is None
 
 
 def test_unknown_compile_value_lists_the_choices():

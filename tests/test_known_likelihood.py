@@ -33,7 +33,10 @@ class TrueLikelihood(CompatibilityFunction):
     def __init__(self):
         super().__init__(1, 1)
 
-    def log_compatibility(self, hidden, x):
+    def project(self, x):
+        return None  # reads x itself, not a learned projection of it
+
+    def log_compatibility(self, hidden, x, projected=None):
         return -0.5 * ((x[:, None, 0] - hidden[..., 0]) / R) ** 2 - math.log(R * math.sqrt(2 * math.pi))
 
 

@@ -261,26 +261,26 @@ class ParticleFilter(nn.Module):
         if noise is None:
             noise = self.draw_noise(belief.num_envs, belief.particles, generator)
         x = torch.cat([obs_code, action_code], dim=-1)
-        update = self._update_function(x.device)
+        compiled = self._compiled_update(x.device)
         projected = None
-        if update is not self._update:  # the deferred-gradient layers run outside the compiled graph
+        if compiled is not None:  # the deferred-gradient layers run outside the compiled graph
             projected = (self.transition.project(x), self.compatibility.project(self._fobs_input(x, obs_code)))
+        update = compiled or self._update
         belief, features, diagnostics, aux = update(belief, x, obs_code, noise, obs, projected, True)
         assert diagnostics is not None
         return belief, features, diagnostics, aux
 
-    def _update_function(self, device: torch.device):
-        """:meth:`_update`, compiled when ``config.compile`` asks for it (built at the first step)."""
+    def _compiled_update(self, device: torch.device):
+        """:meth:`_update` compiled, when ``config.compile`` asks for it and a compiler is found (built at the
+        first step); None for the eager step."""
         if self.config.compile == "off":
-            return self._update
-        compiled = self.__dict__.get("_compiled_update")
-        if compiled is None:
+            return None
+        if "_compiled" not in self.__dict__:
             missing = compiler_missing(device)
             if missing is not None and self.config.compile == "on":
                 raise ConfigError(f"model.belief.compile=on: {missing}; install one or set model.belief.compile=off")
-            compiled = self._update if missing is not None else compile_function(self._update)
-            self.__dict__["_compiled_update"] = compiled
-        return compiled
+            self.__dict__["_compiled"] = None if missing is not None else compile_function(self._update)
+        return self.__dict__["_compiled"]
 
     def _fobs_input(self, x: torch.Tensor, obs_code: torch.Tensor) -> torch.Tensor:
         return x if self.config.fobs_input == "obs_action" else obs_code
@@ -332,7 +332,7 @@ class ParticleFilter(nn.Module):
                                      for p in (trans_ahead, fobs_ahead)), strict=True))
         raw_steps = obs.unbind(0) if obs is not None else (None,) * steps
         noise_steps = [StepNoise(e, u) for e, u in zip(noise.transition.unbind(0), noise.uniforms.unbind(0), strict=True)]
-        update = self._update_function(x.device)
+        update = self._compiled_update(x.device) or self._update
         for t in range(steps):
             if resets[t]:
                 belief = reset_belief(belief, episode_starts[t])
