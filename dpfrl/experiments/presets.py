@@ -101,8 +101,8 @@ def _generic() -> TrainConfig:
     * Small models: H = 64 (the zoo's LSTM 64), a one-layer 64-unit observation MLP, previous-action encoding 16,
       64-unit heads; DPFRL with K = 16 particles, soft-resampling alpha 0.5 and 64 MGF features.
     * 100k agent steps (the zoo's ``n_timesteps``), 20 evaluation episodes.
-    * DPFRL's belief step compiled where a compiler is found (``model.belief.compile=auto``): 1.45x end to end on
-      CartPoleNoVel-v1, which repays its compile time within the first few thousand steps (docs/performance.md).
+    * DPFRL's belief step compiled where a compiler is found (``model.belief.compile=auto``; its speed-up and
+      compile time are measured in docs/performance.md).
     """
     belief = BeliefConfig(hidden_size=64, num_particles=16, alpha=0.5, num_mgf_features=64, compile="auto")
     return TrainConfig(
