@@ -54,7 +54,7 @@ __all__ = ["COMPATIBILITIES", "CONTRASTIVE_OPTIONS", "CONTRASTIVE_REASON", "FOBS
            "BilinearCompatibility", "CompatibilityFunction", "GenerativeCompatibility", "MLPCompatibility",
            "ObservationUpdate", "make_compatibility", "register_compatibility", "register_fobs"]
 
-FOBS_MODELS = ("dpfrl", "dpfrl-p1", "dpfrl-mean", "dpfrl-grumerge")
+FOBS_MODELS = ("dpfrl", "dpfrl-p1", "dpfrl-mean", "dpfrl-grumerge", "dpfrl-pflstm")
 """The named models (``dpfrl models``) with a discriminative f_obs, those the contrastive loss applies to."""
 CONTRASTIVE_OPTIONS = ("contrastive_coef", "contrastive_detach_particles")
 """The options of the contrastive loss on f_obs (dpfrl.belief.contrastive)."""

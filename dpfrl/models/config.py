@@ -11,6 +11,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from dpfrl.belief.compatibility import CONTRASTIVE_REASON
 from dpfrl.belief.particle_filter import BeliefConfig
 from dpfrl.checks import check_choice, check_int, is_int
 from dpfrl.errors import ConfigError
@@ -122,8 +123,7 @@ class ModelConfig:
             check_choice(f"model.{name}", getattr(self, name), allowed)
         if self.kind != "dpfrl" and self.belief.contrastive_coef > 0:
             raise ConfigError(f"model.belief.contrastive_coef={self.belief.contrastive_coef!r} does not apply to model kind "
-                              f"{self.kind!r}: the contrastive loss trains a discriminative f_obs, which models dpfrl, "
-                              "dpfrl-p1, dpfrl-mean and dpfrl-grumerge have")
+                              f"{self.kind!r}: {CONTRASTIVE_REASON}")
         if self.critic_core != "shared" and self.critic_gradient != "core":
             raise ConfigError("model.critic_gradient: only 'core' applies with a critic_core of its own "
                               f"({self.critic_core!r}); set model.critic_core='shared' to detach the shared core")
