@@ -280,7 +280,7 @@ def test_authors_cell_normalises_each_slot_with_batch_statistics_even_in_eval_an
 
 def test_authors_cell_options_and_errors():
     assert BeliefConfig().cell == "pfgru"
-    with pytest.raises(ValueError, match="cell: expected one of pfgru, pflstm, pfgru-authors, got 'gru'"):
+    with pytest.raises(ValueError, match="model.belief.cell: expected one of pfgru, pflstm, pfgru-authors, got 'gru'"):
         BeliefConfig(cell="gru")
     with pytest.raises(ValueError, match="needs num_particles"):
         make_transition("pfgru-authors", 3, 4, 0.0)

@@ -85,5 +85,5 @@ def test_compile_on_without_a_compiler_is_refused_in_one_line(monkeypatch):
 
 
 def test_unknown_compile_value_lists_the_choices():
-    with pytest.raises(ValueError, match="compile.*off.*on.*auto"):
+    with pytest.raises(ValueError, match=r"^model\.belief\.compile: expected one of off, on, auto, got .yes.$"):
         BeliefConfig(compile="yes")

@@ -157,7 +157,7 @@ class BeliefConfig:
                    "summary": SUMMARIES, "mgf_activation": ("exp", "relu"), "mgf_output": ("log", "value"),
                    "compatibility": COMPATIBILITIES, "compile": BELIEF_COMPILE}
         for name, allowed in choices.items():
-            check_choice(name, getattr(self, name), allowed, error=ValueError)
+            check_choice(f"model.belief.{name}", getattr(self, name), allowed, error=ValueError)
         if self.compile == "on" and compiler_missing("cpu") and compiler_missing("cuda"):
             raise ValueError(f"model.belief.compile=on: {compiler_missing('cpu')}; install one or set "
                              "model.belief.compile=auto (eager where none is found) or off")
