@@ -87,3 +87,12 @@ def test_compile_on_without_a_compiler_is_refused_in_one_line(monkeypatch):
 def test_unknown_compile_value_lists_the_choices():
     with pytest.raises(ValueError, match=r"^model\.belief\.compile: expected one of off, on, auto, got .yes.$"):
         BeliefConfig(compile="yes")
+
+
+def test_paper_presets_keep_the_eager_step_and_the_generic_presets_compile_where_they_can():
+    from dpfrl.experiments.presets import get_preset
+
+    for name in ("mountain-hike-l0", "mountain-hike-l100", "flickering-atari-Pong", "cue-memory"):
+        assert get_preset(name).model.belief.compile == "off", name
+    for name in ("generic", "generic-continuous"):
+        assert get_preset(name).model.belief.compile == "auto", name
