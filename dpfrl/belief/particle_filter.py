@@ -45,7 +45,7 @@ from dpfrl.belief.summary import SUMMARIES, BeliefSummary
 from dpfrl.belief.transition import CELLS, make_transition
 from dpfrl.checks import check_choice, check_int, check_number
 from dpfrl.errors import ConfigError, NonFiniteValueError
-from dpfrl.perf.compiled import BELIEF_COMPILE, compile_function, compiler_missing
+from dpfrl.perf.compiled import BELIEF_COMPILE, compile_function, compile_refusal, compiler_missing
 
 __all__ = ["DIAGNOSTICS", "BeliefConfig", "ParticleFilter", "belief_diagnostics", "unused_options"]
 
@@ -159,8 +159,7 @@ class BeliefConfig:
         for name, allowed in choices.items():
             check_choice(f"model.belief.{name}", getattr(self, name), allowed, error=ValueError)
         if self.compile == "on" and compiler_missing("cpu") and compiler_missing("cuda"):
-            raise ValueError(f"model.belief.compile=on: {compiler_missing('cpu')}; install one or set "
-                             "model.belief.compile=auto (eager where none is found) or off")
+            raise ValueError(compile_refusal("cpu"))
         if self.cell == "pflstm" and self.activation != "tanh":
             raise ValueError(f"activation: PF-LSTM uses tanh only, got {self.activation!r}")
 
@@ -278,7 +277,7 @@ class ParticleFilter(nn.Module):
         if "_compiled" not in self.__dict__:
             missing = compiler_missing(device)
             if missing is not None and self.config.compile == "on":
-                raise ConfigError(f"model.belief.compile=on: {missing}; install one or set model.belief.compile=off")
+                raise ConfigError(compile_refusal(device))
             self.__dict__["_compiled"] = None if missing is not None else compile_function(self._update)
         return self.__dict__["_compiled"]
 
@@ -330,14 +329,13 @@ class ParticleFilter(nn.Module):
         trans_ahead, fobs_ahead = self.transition.project(x), self.compatibility.project(self._fobs_input(x, obs_codes))
         projected_steps = list(zip(*(p.unbind(0) if p is not None else (None,) * steps
                                      for p in (trans_ahead, fobs_ahead)), strict=True))
-        raw_steps = obs.unbind(0) if obs is not None else (None,) * steps
-        noise_steps = [StepNoise(e, u) for e, u in zip(noise.transition.unbind(0), noise.uniforms.unbind(0), strict=True)]
         update = self._compiled_update(x.device) or self._update
         for t in range(steps):
             if resets[t]:
                 belief = reset_belief(belief, episode_starts[t])
-            belief, feat, _, step_aux = update(belief, xs[t], obs_steps[t], noise_steps[t], raw_steps[t],
-                                                     projected_steps[t], False)
+            obs_t = obs[t] if obs is not None else None
+            belief, feat, _, step_aux = update(belief, xs[t], obs_steps[t], noise.at(t), obs_t, projected_steps[t],
+                                               False)
             features.append(feat)
             log_weights.append(belief.log_weights)
             steps_aux.append(step_aux)

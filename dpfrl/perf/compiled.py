@@ -19,7 +19,7 @@ from typing import TypeVar
 
 import torch
 
-__all__ = ["BELIEF_COMPILE", "compile_function", "compiler_missing"]
+__all__ = ["BELIEF_COMPILE", "compile_function", "compile_refusal", "compiler_missing"]
 
 BELIEF_COMPILE = ("off", "on", "auto")
 """The choices of ``model.belief.compile``."""
@@ -39,8 +39,14 @@ def compiler_missing(device: torch.device | str) -> str | None:
     return f"compiling is supported on cpu and cuda only, not {kind}"
 
 
+def compile_refusal(device: torch.device | str) -> str:
+    """The one-line error for ``model.belief.compile=on`` where ``device`` has no compiler."""
+    return (f"model.belief.compile=on: {compiler_missing(device)}; install one or set model.belief.compile=auto "
+            "(eager where none is found) or off")
+
+
 def compile_function(fn: F) -> F:
     """``fn`` compiled by ``torch.compile`` (inductor), one graph per input shape (``dynamic=False``), so that the
-    kernels a shape runs do not depend on the order in which shapes were first met (a resumed run computes what
-    the uninterrupted one did)."""
+    kernels a shape runs do not depend on the order in which shapes were first met (a resumed run runs the
+    kernels the uninterrupted one ran)."""
     return torch.compile(fn, dynamic=False)  # type: ignore[return-value]
