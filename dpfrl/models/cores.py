@@ -87,9 +87,13 @@ class Core(nn.Module):
     def unused_options(cls, config: ModelConfig) -> dict[str, str]:
         """The ``model.*`` keys (below ``model.``) that this core leaves unread in ``config``, each with its reason
         (one short clause): by default every belief option and every DVRL option."""
+        return {**cls.unused_belief_options(config), **_dvrl_unused(config)}
+
+    @classmethod
+    def unused_belief_options(cls, config: ModelConfig) -> dict[str, str]:
+        """Every ``model.belief.*`` option (but the size it shares with the model), with :attr:`belief_reason`."""
         out = {f"belief.{f.name}": cls.belief_reason for f in dataclasses.fields(config.belief) if f.name != "hidden_size"}
         out.update({f"belief.{f}": CONTRASTIVE_REASON for f in CONTRASTIVE_OPTIONS})
-        out.update(_dvrl_unused(config))
         return out
 
     def draw_noise(self, num_envs: int, like: torch.Tensor, generator: torch.Generator | None) -> StepNoise | None:

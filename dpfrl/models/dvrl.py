@@ -111,8 +111,7 @@ class DVRLCore(Core):
     @classmethod
     def unused_options(cls, config) -> dict[str, str]:
         """Every belief option (DVRL has its own, ``model.dvrl.*``)."""
-        out = super().unused_options(config)
-        return {k: v for k, v in out.items() if not k.startswith("dvrl.")}
+        return cls.unused_belief_options(config)
 
     @classmethod
     def from_config(cls, config, inputs: CoreInputs) -> DVRLCore:
