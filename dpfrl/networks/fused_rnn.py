@@ -10,6 +10,10 @@ for an LSTM (whose kernel returns the cell state after the longest segment only)
 instead (``pack_padded_sequence``: no padding, but a slower backward pass on CPUs, whose
 kernel slices the packed data step by step). Either way the result equals the step-by-step loop
 ``h = cell(x_t, reset(h))`` up to float rounding (the kernel sums in another order).
+
+On a CPU, where that kernel is a loop of operators recorded one by one by autograd, the sequence runs as one scan
+with a hand-written backward pass instead (:mod:`dpfrl.networks.rnn_scan`), with the same result up to float
+rounding.
 """
 
 from __future__ import annotations
@@ -18,19 +22,27 @@ import torch
 from torch import nn
 from torch.nn.utils.rnn import PackedSequence, pack_padded_sequence, pad_packed_sequence
 
+from dpfrl.networks.rnn_scan import gru_scan, lstm_scan
+
 __all__ = ["fused_rnn"]
 
 State = torch.Tensor | tuple[torch.Tensor, torch.Tensor]
 
 
 def fused_rnn(cell: nn.GRUCell | nn.LSTMCell, x: torch.Tensor, state: State,
-              episode_starts: torch.Tensor) -> tuple[torch.Tensor, State]:
+              episode_starts: torch.Tensor, method: str = "auto") -> tuple[torch.Tensor, State]:
     """Run ``cell`` over ``x [T, B, D]`` from ``state`` (``h [B, H]``, or ``(h, c)`` for an LSTM cell), resetting
     the state to zero before each step where ``episode_starts [T, B]`` is True. Returns the hidden states of
-    every step ``[T, B, H]`` and the final state (of the form of ``state``)."""
+    every step ``[T, B, H]`` and the final state (of the form of ``state``). ``method``: ``"scan"``
+    (:mod:`dpfrl.networks.rnn_scan`), ``"kernel"`` (torch's RNN kernel over the segments) or ``"auto"`` (the
+    scan on a CPU, the kernel elsewhere)."""
     lstm = isinstance(cell, nn.LSTMCell)
     if lstm != isinstance(state, tuple):
         raise ValueError("state: an LSTM cell takes (h, c), a GRU cell h")
+    if method not in ("auto", "scan", "kernel"):
+        raise ValueError(f"method: 'auto', 'scan' or 'kernel', not {method!r}")
+    if method == "scan" or (method == "auto" and x.device.type == "cpu"):
+        return _scan(cell, x, state, episode_starts)
     t_len, b = episode_starts.shape
     weight = cell.weight_ih
     x = x.to(weight.dtype)
@@ -65,6 +77,17 @@ def fused_rnn(cell: nn.GRUCell | nn.LSTMCell, x: torch.Tensor, state: State,
         return hidden, hidden[-1]
     last = segment.reshape(b, t_len)[:, -1]  # each env's last segment
     return hidden, (hidden[-1], c_n[0][last])
+
+
+def _scan(cell: nn.GRUCell | nn.LSTMCell, x: torch.Tensor, state: State,
+          episode_starts: torch.Tensor) -> tuple[torch.Tensor, State]:
+    """:func:`fused_rnn` as one scan (:mod:`dpfrl.networks.rnn_scan`)."""
+    keep = (~episode_starts.to(torch.bool)).to(torch.float32)
+    if isinstance(state, tuple):
+        hidden, c = lstm_scan(cell, x, state[0], state[1], keep)  # type: ignore[arg-type]
+        return hidden, (hidden[-1], c)
+    hidden = gru_scan(cell, x, state, keep)  # type: ignore[arg-type]
+    return hidden, hidden[-1]
 
 
 def _run(lstm: bool, data: torch.Tensor, batch_sizes: torch.Tensor | None, starts: list[torch.Tensor],
