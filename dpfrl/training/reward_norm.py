@@ -2,14 +2,16 @@
 does for rewards (``algo.normalize_reward``).
 
 Each env keeps a discounted return ``R <- gamma * R + r``; every step folds the envs' ``R`` into a running
-variance (:class:`~dpfrl.networks.running_norm.RunningNorm`, the same ``count = 1e-4`` start) and the training
-reward becomes ``clip(r / sqrt(var + 1e-8), -10, 10)``; ``R`` restarts at 0 after a step that ends the env's
-episode (terminated or truncated). Only the rewards the returns are built from change: episode returns and
+variance (the parallel update of :class:`~dpfrl.networks.running_norm.RunningNorm`, with the same
+``count = 1e-4`` start, kept as float64 numbers so that a step costs no tensor operators) and the training reward
+becomes ``clip(r / sqrt(var + 1e-8), -10, 10)``; ``R`` restarts at 0 after a step that ends the env's episode
+(terminated or truncated). Only the rewards the returns are built from change: episode returns and
 scores are the env's own. The statistics travel in checkpoints, so a resumed run continues them exactly.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -25,26 +27,38 @@ class RewardNormalizer:
 
     def __init__(self, num_envs: int, gamma: float, clip: float = 10.0, eps: float = 1e-8):
         self.gamma, self.clip, self.eps = float(gamma), float(clip), float(eps)
-        self.stats = RunningNorm(())
+        self.mean, self.var, self.count = 0.0, 1.0, 1e-4  # RunningNorm's start
         self.returns = np.zeros(num_envs, np.float64)
 
     def __call__(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
         """The normalised rewards ``[num_envs]`` of one step; ``done`` marks the envs whose episode it ended."""
         reward = np.asarray(reward, np.float64)
         self.returns = self.returns * self.gamma + reward
-        self.stats.update(torch.from_numpy(self.returns))
-        scale = float(torch.sqrt(self.stats.var + self.eps))
+        self._fold(self.returns)
+        scale = math.sqrt(self.var + self.eps)
         out = np.clip(reward / scale, -self.clip, self.clip)
         self.returns[np.asarray(done, bool)] = 0.0
         return out
 
+    def _fold(self, batch: np.ndarray) -> None:
+        """RunningNorm's update of the mean, variance and count with the values ``batch``."""
+        n = batch.size
+        total = self.count + n
+        delta = float(batch.mean()) - self.mean
+        m2 = self.var * self.count + float(batch.var()) * n + delta * delta * self.count * n / total
+        self.mean += delta * n / total
+        self.var, self.count = m2 / total, total
+
     def state_dict(self) -> dict[str, Any]:
-        return {"stats": {k: v.clone() for k, v in self.stats.state_dict().items()},
-                "returns": torch.from_numpy(self.returns.copy())}
+        stats = {k: torch.tensor(v, dtype=torch.float64) for k, v in
+                 (("mean", self.mean), ("var", self.var), ("count", self.count))}
+        return {"stats": stats, "returns": torch.from_numpy(self.returns.copy())}
 
     def load_state_dict(self, data: dict[str, Any]) -> None:
         returns = torch.as_tensor(data["returns"], dtype=torch.float64).numpy()
         if returns.shape != self.returns.shape:
             raise ValueError(f"reward normaliser: {returns.shape[0]} envs' returns saved, {self.returns.shape[0]} envs now")
-        self.stats.load_state_dict(data["stats"])
+        stats = RunningNorm(())
+        stats.load_state_dict(data["stats"])  # checks the names and shapes
+        self.mean, self.var, self.count = (float(getattr(stats, k)) for k in ("mean", "var", "count"))
         self.returns = returns.copy()
