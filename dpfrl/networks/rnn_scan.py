@@ -34,6 +34,8 @@ def _starts(h0: torch.Tensor, out: torch.Tensor, keep: torch.Tensor) -> torch.Te
 
 
 class _GRUScan(torch.autograd.Function):
+    """``nn.GRUCell`` over ``[T, B]`` steps with resets; keeps the gates, candidates and step-start states."""
+
     @staticmethod
     def forward(ctx, x, h0, keep, w_ih, w_hh, b_ih, b_hh):
         t_len, b = keep.shape
@@ -83,6 +85,8 @@ class _GRUScan(torch.autograd.Function):
 
 
 class _LSTMScan(torch.autograd.Function):
+    """``nn.LSTMCell`` over ``[T, B]`` steps with resets; keeps the gates, ``tanh(c)`` and step-start states."""
+
     @staticmethod
     def forward(ctx, x, h0, c0, keep, w_ih, w_hh, b_ih, b_hh):
         t_len, b = keep.shape
