@@ -124,7 +124,8 @@ SEQUENCE_CASES = [("dpfrl", "shared", {}), ("gru", "shared", {}), ("lstm", "shar
                   ("dpfrl", "shared", {"summary": "mean"}), ("dpfrl", "shared", {"summary": "gru"}),
                   ("dpfrl", "shared", {"num_particles": 1}), ("dpfrl", "shared", {"compatibility": "generative"}),
                   ("dpfrl", "shared", {"cell": "pflstm"}), ("dpfrl", "shared", {"cell": "pfgru-authors"}),
-                  ("dpfrl", "shared", {"fobs_hidden": 5})]
+                  ("dpfrl", "shared", {"fobs_hidden": 5}),
+                  ("dpfrl", "shared", {"mgf_activation": "relu", "mgf_batchnorm": True})]  # summarised step by step
 
 
 @pytest.mark.parametrize(("kind", "critic_core", "belief"), SEQUENCE_CASES,
@@ -178,8 +179,10 @@ def test_step_by_step_equals_evaluate_sequence(kind, critic_core, belief):
         model.zero_grad()
         loss.backward()
         grads.append([p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in params])
+    # the MGF locations' bias before a BatchNorm has a true gradient of 0: on both sides it is rounding noise
+    atol = 1e-5 if belief.get("mgf_batchnorm") else 1e-6
     for name, a, b in zip([n for n, _ in model.named_parameters()], *grads, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=atol, msg=name)
 
 
 def policy_state():

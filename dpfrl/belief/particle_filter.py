@@ -286,10 +286,10 @@ class ParticleFilter(nn.Module):
 
     def _update(self, belief: ParticleBelief, x: torch.Tensor, obs_code: torch.Tensor, noise: StepNoise,
                 obs: torch.Tensor | None, projected: tuple[torch.Tensor | None, torch.Tensor | None] | None,
-                diagnose: bool):
+                diagnose: bool, summarize: bool = True):
         """Algorithm 1's step on ``x = [obs_code, action_code]`` (``projected``: the transition's and the
         observation update's projections of their inputs, when computed ahead); the diagnostics only when
-        ``diagnose``."""
+        ``diagnose``, the summary features only when ``summarize`` (None otherwise)."""
         trans_ahead, fobs_ahead = (None, None) if projected is None else projected
         ahead = {} if trans_ahead is None else {"projected": trans_ahead}
         particles, std = self.transition(belief.particles, x, noise=noise.transition, return_std=True, **ahead)
@@ -303,7 +303,7 @@ class ParticleFilter(nn.Module):
             diagnostics = belief_diagnostics(hidden, belief.log_weights, belief.log_weights - prior_log_weights, std)
         if self.config.resample:
             belief = soft_resample(belief, self.config.alpha, uniforms=noise.uniforms)
-        features = self.summary(self.transition.hidden(belief.particles), belief.log_weights)
+        features = self.summary(self.transition.hidden(belief.particles), belief.log_weights) if summarize else None
         aux = {"fobs_particles": hidden, "fobs_prior": prior_log_weights, "fobs_input": fobs_x}
         return belief, features, diagnostics, aux
 
@@ -313,15 +313,18 @@ class ParticleFilter(nn.Module):
         """T steps of stored ``noise`` for an update's re-run: ``(final belief, features [T, B, F], ESS [T, B],
         aux {name: [T, ...]} or None)``. Equal to T calls of :meth:`step_with_aux` after
         :func:`~dpfrl.belief.particles.reset_belief`, with the work an update does not need left out: the
-        transition's input projection of all steps is one matmul, the inputs are checked once, and no
-        diagnostics are computed."""
+        transition's input projection of all steps is one matmul, the inputs are checked once, no diagnostics
+        are computed, and the summary (which the recursion does not read) runs once over all steps, unless it
+        normalises by batch statistics (``mgf_batchnorm`` in training), which are per step."""
         self._check_inputs(belief, obs_codes[0], action_codes[0])
         if self.config.check_finite:
             for name, value in (("obs_code", obs_codes), ("action_code", action_codes)):
                 if not bool(torch.isfinite(value).all()):
                     raise NonFiniteValueError(f"{name}: expected finite values, got NaN or inf")
         x = torch.cat([obs_codes, action_codes], dim=-1)
-        features, log_weights, steps_aux = [], [], []
+        features: list[torch.Tensor] = []
+        log_weights: list[torch.Tensor] = []
+        steps_aux: list[dict[str, torch.Tensor]] = []
         resets = episode_starts.any(dim=1).tolist()  # one sync: the steps at which some env starts an episode
         # unbind, not x[t]: the backward of T unbound views is one stack, of T selects T full-size zero tensors
         steps = x.shape[0]
@@ -330,17 +333,25 @@ class ParticleFilter(nn.Module):
         projected_steps = list(zip(*(p.unbind(0) if p is not None else (None,) * steps
                                      for p in (trans_ahead, fobs_ahead)), strict=True))
         update = self._compiled_update(x.device) or self._update
+        per_step = self.summary.batch_statistics
+        particles: list[torch.Tensor] = []
         for t in range(steps):
             if resets[t]:
                 belief = reset_belief(belief, episode_starts[t])
             obs_t = obs[t] if obs is not None else None
             belief, feat, _, step_aux = update(belief, xs[t], obs_steps[t], noise.at(t), obs_t, projected_steps[t],
-                                               False)
-            features.append(feat)
+                                               False, per_step)
+            (features if per_step else particles).append(feat if per_step else belief.particles)
             log_weights.append(belief.log_weights)
             steps_aux.append(step_aux)
         stacked = {k: torch.stack([a[k] for a in steps_aux]) for k in steps_aux[0]} if aux else None
-        return belief, torch.stack(features), effective_sample_size(torch.stack(log_weights)), stacked
+        all_log_weights = torch.stack(log_weights)
+        if per_step:
+            all_features = torch.stack(features)
+        else:  # one summary over the T x B beliefs
+            hidden = self.transition.hidden(torch.stack(particles).flatten(0, 1))
+            all_features = self.summary(hidden, all_log_weights.flatten(0, 1)).unflatten(0, all_log_weights.shape[:2])
+        return belief, all_features, effective_sample_size(all_log_weights), stacked
 
     def unroll(
         self,

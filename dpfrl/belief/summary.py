@@ -89,6 +89,12 @@ class BeliefSummary(DeclaresOptions, nn.Module):
         """Raise ValueError if this summary cannot have ``num_features`` features (those it ignores pass)."""
 
     @property
+    def batch_statistics(self) -> bool:
+        """Whether the features depend on the batch they are computed in (BatchNorm in training mode), so that a
+        sequence's steps must be summarised one by one."""
+        return self.training and any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in self.modules())
+
+    @property
     def output_size(self) -> int:
         return self.hidden_size + self.num_features
 
