@@ -1,4 +1,4 @@
-"""A GRU or LSTM cell run over a stored sequence as one fused recurrent kernel, with episode resets.
+"""A GRU or LSTM cell run over a stored sequence in one call (a fused kernel, or a scan on a CPU), with episode resets.
 
 A rollout ``[T, B]`` holds, per env, several segments between episode starts: the state is reset to zero
 before every step that starts an episode. :func:`fused_rnn` cuts the sequence into those segments, lays them
