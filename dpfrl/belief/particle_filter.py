@@ -341,7 +341,10 @@ class ParticleFilter(nn.Module):
             obs_t = obs[t] if obs is not None else None
             belief, feat, _, step_aux = update(belief, xs[t], obs_steps[t], noise.at(t), obs_t, projected_steps[t],
                                                False, per_step)
-            (features if per_step else particles).append(feat if per_step else belief.particles)
+            if per_step:
+                features.append(feat)
+            else:
+                particles.append(belief.particles)
             log_weights.append(belief.log_weights)
             steps_aux.append(step_aux)
         stacked = {k: torch.stack([a[k] for a in steps_aux]) for k in steps_aux[0]} if aux else None

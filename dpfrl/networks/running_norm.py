@@ -13,7 +13,16 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["RunningNorm"]
+__all__ = ["RunningNorm", "fold_moments"]
+
+
+def fold_moments(mean, var, count, batch_mean, batch_var, n: int):
+    """The running ``(mean, var, count)`` with a batch of ``n`` values of mean ``batch_mean`` and (population)
+    variance ``batch_var`` folded in (Chan et al.'s parallel update); numbers or tensors alike."""
+    total = count + n
+    delta = batch_mean - mean
+    m2 = var * count + batch_var * n + delta * delta * count * n / total
+    return mean + delta * n / total, m2 / total, total
 
 
 class RunningNorm(nn.Module):
@@ -41,10 +50,7 @@ class RunningNorm(nn.Module):
         n = batch.shape[0]
         if n == 0:
             return
-        mean, var = batch.mean(0), batch.var(0, unbiased=False)
-        total = self.count + n
-        delta = mean - self.mean
-        m2 = self.var * self.count + var * n + delta.square() * self.count * n / total
-        self.mean.add_(delta * n / total)
-        self.var.copy_(m2 / total)
-        self.count.copy_(total)
+        mean, var, count = fold_moments(self.mean, self.var, self.count, batch.mean(0), batch.var(0, unbiased=False), n)
+        self.mean.copy_(mean)
+        self.var.copy_(var)
+        self.count.copy_(count)

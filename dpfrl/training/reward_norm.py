@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dpfrl.networks.running_norm import RunningNorm
+from dpfrl.networks.running_norm import RunningNorm, fold_moments
 
 __all__ = ["RewardNormalizer"]
 
@@ -34,20 +34,12 @@ class RewardNormalizer:
         """The normalised rewards ``[num_envs]`` of one step; ``done`` marks the envs whose episode it ended."""
         reward = np.asarray(reward, np.float64)
         self.returns = self.returns * self.gamma + reward
-        self._fold(self.returns)
+        self.mean, self.var, self.count = fold_moments(self.mean, self.var, self.count, float(self.returns.mean()),
+                                                       float(self.returns.var()), self.returns.size)
         scale = math.sqrt(self.var + self.eps)
         out = np.clip(reward / scale, -self.clip, self.clip)
         self.returns[np.asarray(done, bool)] = 0.0
         return out
-
-    def _fold(self, batch: np.ndarray) -> None:
-        """RunningNorm's update of the mean, variance and count with the values ``batch``."""
-        n = batch.size
-        total = self.count + n
-        delta = float(batch.mean()) - self.mean
-        m2 = self.var * self.count + float(batch.var()) * n + delta * delta * self.count * n / total
-        self.mean += delta * n / total
-        self.var, self.count = m2 / total, total
 
     def state_dict(self) -> dict[str, Any]:
         stats = {k: torch.tensor(v, dtype=torch.float64) for k, v in
