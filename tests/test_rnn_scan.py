@@ -50,3 +50,10 @@ def test_scan_weight_gradients(kind):
         return gru_scan(twin, x, h0, keep) if kind == "gru" else lstm_scan(twin, x, h0, c0, keep)
 
     assert torch.autograd.gradcheck(fn, tuple(p.detach().clone().requires_grad_() for p in cell.parameters()))
+
+
+def test_scan_refuses_tensors_off_the_cpu():
+    cell = nn.GRUCell(3, 4, device="meta")
+    x, h0, keep = torch.zeros(2, 1, 3, device="meta"), torch.zeros(1, 4, device="meta"), torch.ones(2, 1, device="meta")
+    with pytest.raises(ValueError, match="runs on a CPU, not meta; use fused_rnn"):
+        gru_scan(cell, x, h0, keep)

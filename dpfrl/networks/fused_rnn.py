@@ -34,7 +34,7 @@ def fused_rnn(cell: nn.GRUCell | nn.LSTMCell, x: torch.Tensor, state: State,
     """Run ``cell`` over ``x [T, B, D]`` from ``state`` (``h [B, H]``, or ``(h, c)`` for an LSTM cell), resetting
     the state to zero before each step where ``episode_starts [T, B]`` is True. Returns the hidden states of
     every step ``[T, B, H]`` and the final state (of the form of ``state``). ``method``: ``"scan"``
-    (:mod:`dpfrl.networks.rnn_scan`), ``"kernel"`` (torch's RNN kernel over the segments) or ``"auto"`` (the
+    (:mod:`dpfrl.networks.rnn_scan`, CPU tensors only), ``"kernel"`` (torch's RNN kernel over the segments) or ``"auto"`` (the
     scan on a CPU, the kernel elsewhere)."""
     lstm = isinstance(cell, nn.LSTMCell)
     if lstm != isinstance(state, tuple):

@@ -1,4 +1,4 @@
-"""A GRU or LSTM cell scanned over a stored sequence with episode resets, with a hand-written backward pass.
+"""A GRU or LSTM cell scanned over a stored sequence with episode resets, on a CPU, with a hand-written backward pass.
 
 On a CPU, torch's multi-step RNN kernel is a loop of cell operators recorded one by one by autograd, and the
 backward of its per-step slices of the input projection writes a zero tensor of the whole projection for each
@@ -6,19 +6,27 @@ step (work quadratic in the sequence's length). :func:`gru_scan` and :func:`lstm
 each instead:
 
 - forward: the input projections of all steps in one matmul, then per step one matmul with the recurrent
-  weights and a few elementwise operators, none of them recorded by autograd;
+  weights and the gates' elementwise arithmetic;
 - backward: the same loop in reverse, from the gates the forward pass kept; the weight gradients are one matmul
   each over all steps.
+
+A policy's cell is small (a batch of a few envs, 64 units), so each step's elementwise arithmetic costs its
+operators' dispatch rather than its arithmetic. The loops therefore run it on NumPy views of the tensors' memory
+(an operator on a few hundred numbers costs far less to call there), and their matmuls stay torch's, which keep
+to ``torch.set_num_threads``. The logistic function is evaluated as ``(1 + tanh(x / 2)) / 2``, which never
+overflows (for the LSTM, with its g gate's tanh, in one pass over all four gates).
 
 The state is multiplied by ``keep [T, B]`` (0 where an episode starts, 1 elsewhere) before each step, so the scan
 equals the step loop ``h = cell(x_t, h * keep_t)`` (:mod:`dpfrl.networks.fused_rnn`) up to float rounding. The
 equations and gate orders are torch's ``nn.GRUCell`` and ``nn.LSTMCell``. The scan runs in float32 (under autocast
-too, as torch's RNN kernels do on a CPU).
+too, as torch's RNN kernels do on a CPU), or float64.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from torch.autograd.function import once_differentiable
 
 __all__ = ["gru_scan", "lstm_scan"]
 
@@ -33,49 +41,92 @@ def _starts(h0: torch.Tensor, out: torch.Tensor, keep: torch.Tensor) -> torch.Te
     return torch.cat([h0[None], out[:-1]]) * keep[..., None]
 
 
+def _np(t: torch.Tensor) -> np.ndarray:
+    """A NumPy view of ``t``'s memory (no copy)."""
+    return t.detach().numpy()
+
+
+def _sigmoid_(a: np.ndarray) -> None:
+    """The logistic function of ``a`` in place, as ``(1 + tanh(a / 2)) / 2``."""
+    np.multiply(a, 0.5, out=a)
+    np.tanh(a, out=a)
+    np.multiply(a, 0.5, out=a)
+    np.add(a, 0.5, out=a)
+
+
+def _lstm_gate_scale(hid: int, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """``s`` and ``s0`` with ``tanh(x s) s + s0`` the logistic of the i, f and o gates (``s = 1/2``, ``s0 = 1/2``)
+    and tanh of the g gate (``s = 1``, ``s0 = 0``)."""
+    scale = np.full(4 * hid, 0.5, dtype=dtype)
+    scale[2 * hid:3 * hid] = 1.0
+    return scale, np.where(scale == 1.0, 0.0, 0.5).astype(dtype)
+
+
+class _State:
+    """The recurrent state between steps: a tensor and a NumPy view of its memory."""
+
+    def __init__(self, t: torch.Tensor):
+        self.t, self.a = t, _np(t)
+
+    def reset(self, keep: np.ndarray) -> None:
+        """The state times the step's ``keep``, into new memory (the tensor it came from belongs to the caller)."""
+        t = torch.empty_like(self.t)
+        self.t, self.a = t, np.multiply(self.a, keep, out=_np(t))
+
+    def set(self, t: torch.Tensor, a: np.ndarray) -> None:
+        self.t, self.a = t, a
+
+
 class _GRUScan(torch.autograd.Function):
-    """``nn.GRUCell`` over ``[T, B]`` steps with resets; keeps the gates, candidates and step-start states."""
+    """``nn.GRUCell`` over ``[T, B]`` steps with resets; keeps the gates, recurrent projections and step-start states."""
 
     @staticmethod
     def forward(ctx, x, h0, keep, w_ih, w_hh, b_ih, b_hh):
         t_len, b = keep.shape
         hid = w_hh.shape[1]
-        gi = torch.addmm(b_ih, x.reshape(t_len * b, -1), w_ih.t()).view(t_len, b, 3 * hid)
-        gi_rz, gi_n = gi[..., :2 * hid].contiguous().unbind(0), gi[..., 2 * hid:].contiguous().unbind(0)
-        rz, n, out = (x.new_empty(t_len, b, k * hid) for k in (2, 1, 1))
-        rz_l, n_l, out_l = rz.unbind(0), n.unbind(0), out.unbind(0)
-        r, z = rz[..., :hid].unbind(0), rz[..., hid:].unbind(0)
-        keep_l = keep[..., None].unbind(0)
-        resets, w_hh_t, h, gh = _resets(keep), w_hh.t(), h0, []
+        gi = _np(torch.addmm(b_ih, x.reshape(t_len * b, -1), w_ih.t()).view(t_len, b, 3 * hid))
+        gh, rz, n, out = (x.new_empty(t_len, b, k * hid) for k in (3, 2, 1, 1))
+        gh_a, rz_a, n_a, out_a = _np(gh), _np(rz), _np(n), _np(out)
+        gh_l, out_l = gh.unbind(0), out.unbind(0)  # per-step tensor views, made at once
+        keep_a = _np(keep)[..., None]
+        resets, w_hh_t, b_hh, h = _resets(keep), w_hh.detach().t(), b_hh.detach(), _State(h0.detach())
         for t in range(t_len):
             if resets[t]:
-                h = h * keep_l[t]
-            gh.append(torch.addmm(b_hh, h, w_hh_t))
-            torch.add(gi_rz[t], gh[t][:, :2 * hid], out=rz_l[t]).sigmoid_()
-            torch.addcmul(gi_n[t], r[t], gh[t][:, 2 * hid:], out=n_l[t]).tanh_()
-            h = torch.lerp(n_l[t], h, z[t], out=out_l[t])  # (1 - z) n + z h
-        gh_n = torch.stack(gh)[..., 2 * hid:]
-        ctx.save_for_backward(x, keep, w_ih, w_hh, _starts(h0, out, keep), rz, n, gh_n)
+                h.reset(keep_a[t])
+            torch.addmm(b_hh, h.t, w_hh_t, out=gh_l[t])
+            a = np.add(gi[t, :, :2 * hid], gh_a[t, :, :2 * hid], out=rz_a[t])
+            _sigmoid_(a)  # [r, z]
+            c = np.multiply(a[:, :hid], gh_a[t, :, 2 * hid:], out=n_a[t])
+            np.add(c, gi[t, :, 2 * hid:], out=c)
+            np.tanh(c, out=c)
+            o = np.subtract(h.a, c, out=out_a[t])  # h' = n + z (h - n)
+            np.multiply(o, a[:, hid:], out=o)
+            np.add(o, c, out=o)
+            h.set(out_l[t], o)
+        ctx.save_for_backward(x, keep, w_ih, w_hh, _starts(h0, out, keep), rz, n, gh[..., 2 * hid:])
         ctx.resets = resets
         return out
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad_out):
         x, keep, w_ih, w_hh, prev, rz, n, gh_n = ctx.saved_tensors
         t_len, b, hid = prev.shape
         r, z = rz[..., :hid], rz[..., hid:]
         d_an = (1 - z) * (1 - n * n)  # d a_n / d h', per unit of the step's output gradient
         per_dh = torch.cat([d_an * gh_n * r * (1 - r), (prev - n) * z * (1 - z), d_an * r], dim=-1)  # d gh / d h'
-        dh_all = x.new_empty(t_len, b, hid)
-        dh_l, grad_l, z_l, per_l = dh_all.unbind(0), grad_out.unbind(0), z.unbind(0), per_dh.unbind(0)
-        keep_l = keep[..., None].unbind(0)
-        carry = torch.zeros_like(prev[0])
+        dh_all, d_gh, carry = x.new_empty(t_len, b, hid), x.new_empty(t_len, b, 3 * hid), x.new_zeros(b, hid)
+        per_a, dh_a, d_gh_a, z_a = _np(per_dh).reshape(t_len, b, 3, hid), _np(dh_all), _np(d_gh), _np(z)
+        grad_a, carry_a, keep_a = _np(grad_out.contiguous()), _np(carry), _np(keep)[..., None]
+        through_z, d_gh_l = np.empty_like(carry_a), d_gh.unbind(0)
         for t in reversed(range(t_len)):
-            dh = torch.add(grad_l[t], carry, out=dh_l[t])
-            carry = torch.addmm(dh * z_l[t], dh.repeat(1, 3) * per_l[t], w_hh)
+            dh = np.add(grad_a[t], carry_a, out=dh_a[t])
+            np.multiply(per_a[t], dh[:, None, :], out=d_gh_a[t].reshape(b, 3, hid))
+            torch.mm(d_gh_l[t], w_hh, out=carry)
+            np.multiply(dh, z_a[t], out=through_z)
+            np.add(carry_a, through_z, out=carry_a)
             if ctx.resets[t]:
-                carry = carry * keep_l[t]
-        d_gh = per_dh * dh_all.repeat(1, 1, 3)
+                np.multiply(carry_a, keep_a[t], out=carry_a)
         d_gi = torch.cat([d_gh[..., :2 * hid], dh_all * d_an], dim=-1)
         flat_gi, flat_gh = d_gi.view(t_len * b, -1), d_gh.view(t_len * b, -1)
         d_x = (flat_gi @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
@@ -91,68 +142,91 @@ class _LSTMScan(torch.autograd.Function):
     def forward(ctx, x, h0, c0, keep, w_ih, w_hh, b_ih, b_hh):
         t_len, b = keep.shape
         hid = w_hh.shape[1]
-        gx = torch.addmm(b_ih + b_hh, x.reshape(t_len * b, -1), w_ih.t()).view(t_len, b, 4 * hid).unbind(0)
-        pre, gates, c_all, tanh_c, out = (x.new_empty(t_len, b, k * hid) for k in (4, 4, 1, 1, 1))
-        pre_l, gates_l, c_l, tanh_l, out_l = (v.unbind(0) for v in (pre, gates, c_all, tanh_c, out))
-        i, f, g, o = (gates[..., k * hid:(k + 1) * hid].unbind(0) for k in range(4))  # torch's gate order
-        pre_g = pre[..., 2 * hid:3 * hid].unbind(0)
-        keep_l = keep[..., None].unbind(0)
-        resets, w_hh_t, h, c = _resets(keep), w_hh.t(), h0, c0
+        gx = torch.addmm(b_ih + b_hh, x.reshape(t_len * b, -1), w_ih.t()).view(t_len, b, 4 * hid)
+        gates, c_all, tanh_c, out = (x.new_empty(t_len, b, k * hid) for k in (4, 1, 1, 1))
+        gates_a, c_a, tanh_a, out_a = _np(gates), _np(c_all), _np(tanh_c), _np(out)
+        gates_l, c_l, out_l = gates.unbind(0), c_all.unbind(0), out.unbind(0)
+        keep_a = _np(keep)[..., None]
+        resets, w_hh_t, h, c = _resets(keep), w_hh.detach().t(), _State(h0.detach()), _State(c0.detach())
+        scale, shift = _lstm_gate_scale(hid, gates_a.dtype)
+        gx_l, ig = gx.unbind(0), np.empty((b, hid), dtype=gates_a.dtype)
         for t in range(t_len):
             if resets[t]:
-                h, c = h * keep_l[t], c * keep_l[t]
-            torch.addmm(gx[t], h, w_hh_t, out=pre_l[t])
-            torch.sigmoid(pre_l[t], out=gates_l[t])
-            torch.tanh(pre_g[t], out=g[t])
-            c = torch.addcmul(f[t] * c, i[t], g[t], out=c_l[t])
-            h = torch.mul(o[t], torch.tanh(c, out=tanh_l[t]), out=out_l[t])
+                h.reset(keep_a[t])
+                c.reset(keep_a[t])
+            torch.addmm(gx_l[t], h.t, w_hh_t, out=gates_l[t])
+            g = gates_a[t]  # torch's gate order: i, f, g, o; the logistic of i, f, o and tanh of g in one pass
+            np.multiply(g, scale, out=g)
+            np.tanh(g, out=g)
+            np.multiply(g, scale, out=g)
+            np.add(g, shift, out=g)
+            c_t = np.multiply(g[:, hid:2 * hid], c.a, out=c_a[t])  # c' = f c + i g
+            np.multiply(g[:, :hid], g[:, 2 * hid:3 * hid], out=ig)
+            np.add(c_t, ig, out=c_t)
+            np.tanh(c_t, out=tanh_a[t])
+            np.multiply(g[:, 3 * hid:], tanh_a[t], out=out_a[t])
+            h.set(out_l[t], out_a[t])
+            c.set(c_l[t], c_t)
         ctx.save_for_backward(x, keep, w_ih, w_hh, _starts(h0, out, keep), _starts(c0, c_all, keep), gates, tanh_c)
         ctx.resets = resets
         return out, c_all[-1].clone()
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad_out, grad_c_last):
         x, keep, w_ih, w_hh, prev_h, prev_c, gates, tanh_c = ctx.saved_tensors
         t_len, b, hid = prev_h.shape
         i, f, g, o = gates.chunk(4, dim=-1)
         dc_per_dh = o * (1 - tanh_c * tanh_c)
         per_d = torch.cat([g * i * (1 - i), prev_c * f * (1 - f), i * (1 - g * g), tanh_c * o * (1 - o)], dim=-1)
-        d_pre = x.new_empty(t_len, b, 4 * hid)
-        d_pre_l, grad_l, per_l, dcdh_l, f_l = (v.unbind(0) for v in (d_pre, grad_out, per_d, dc_per_dh, f))
-        keep_l = keep[..., None].unbind(0)
-        carry_h = torch.zeros_like(prev_h[0])
-        carry_c = grad_c_last.clone()
+        d_pre, carry_h = x.new_empty(t_len, b, 4 * hid), x.new_zeros(b, hid)
+        per_a, d_pre_a = _np(per_d).reshape(t_len, b, 4, hid), _np(d_pre).reshape(t_len, b, 4, hid)
+        grad_a, dcdh_a, f_a, keep_a = _np(grad_out.contiguous()), _np(dc_per_dh), _np(f.contiguous()), _np(keep)[..., None]
+        carry_h_a, carry_c = _np(carry_h), _np(grad_c_last).copy()
+        dh, dc, d_pre_l = np.empty_like(carry_h_a), np.empty_like(carry_h_a), d_pre.unbind(0)
         for t in reversed(range(t_len)):
-            dh = grad_l[t] + carry_h
-            dc = torch.addcmul(carry_c, dh, dcdh_l[t])
-            torch.mul(torch.cat([dc, dc, dc, dh], dim=1), per_l[t], out=d_pre_l[t])
-            carry_h, carry_c = d_pre_l[t] @ w_hh, dc * f_l[t]
+            np.add(grad_a[t], carry_h_a, out=dh)
+            np.multiply(dh, dcdh_a[t], out=dc)
+            np.add(dc, carry_c, out=dc)
+            np.multiply(per_a[t, :, :3], dc[:, None, :], out=d_pre_a[t, :, :3])
+            np.multiply(per_a[t, :, 3], dh, out=d_pre_a[t, :, 3])
+            torch.mm(d_pre_l[t], w_hh, out=carry_h)
+            np.multiply(dc, f_a[t], out=carry_c)
             if ctx.resets[t]:
-                carry_h, carry_c = carry_h * keep_l[t], carry_c * keep_l[t]
+                np.multiply(carry_h_a, keep_a[t], out=carry_h_a)
+                np.multiply(carry_c, keep_a[t], out=carry_c)
         flat = d_pre.view(t_len * b, -1)
         d_x = (flat @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
         d_w_ih = flat.t() @ x.reshape(t_len * b, -1)
         d_w_hh = flat.t() @ prev_h.reshape(t_len * b, hid)
         d_b = flat.sum(0)
-        return d_x, carry_h, carry_c, None, d_w_ih, d_w_hh, d_b, d_b
+        return d_x, carry_h, torch.from_numpy(carry_c), None, d_w_ih, d_w_hh, d_b, d_b
 
 
-def _at_least_float32(*tensors: torch.Tensor) -> list[torch.Tensor]:
-    return [t if t.dtype == torch.float64 else t.float() for t in tensors]
+def _cpu_float(*tensors: torch.Tensor) -> list[torch.Tensor]:
+    """``tensors`` as contiguous float32 (float64 stays float64)."""
+    return [(t if t.dtype == torch.float64 else t.float()).contiguous() for t in tensors]
+
+
+def _refuse_off_cpu(x: torch.Tensor) -> None:
+    if x.device.type != "cpu":
+        raise ValueError(f"the RNN scan runs on a CPU, not {x.device.type}; use fused_rnn(method='kernel') there")
 
 
 def gru_scan(cell: torch.nn.GRUCell, x: torch.Tensor, h0: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
     """The GRU ``cell`` over ``x [T, B, D]`` from ``h0 [B, H]``, the state multiplied by ``keep [T, B]`` before
-    each step; the hidden states of every step ``[T, B, H]``."""
-    with torch.autocast(x.device.type, enabled=False):
-        args = _at_least_float32(x, h0, keep, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
+    each step; the hidden states of every step ``[T, B, H]``. CPU tensors only."""
+    _refuse_off_cpu(x)
+    with torch.autocast("cpu", enabled=False):
+        args = _cpu_float(x, h0, keep, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
         return _GRUScan.apply(*args)
 
 
 def lstm_scan(cell: torch.nn.LSTMCell, x: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor,
               keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The LSTM ``cell`` over ``x [T, B, D]`` from ``(h0, c0)``, the state multiplied by ``keep [T, B]`` before
-    each step; the hidden states of every step ``[T, B, H]`` and the last cell state ``[B, H]``."""
-    with torch.autocast(x.device.type, enabled=False):
-        args = _at_least_float32(x, h0, c0, keep, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
+    each step; the hidden states of every step ``[T, B, H]`` and the last cell state ``[B, H]``. CPU tensors only."""
+    _refuse_off_cpu(x)
+    with torch.autocast("cpu", enabled=False):
+        args = _cpu_float(x, h0, c0, keep, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
         return _LSTMScan.apply(*args)
