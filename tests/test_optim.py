@@ -5,6 +5,7 @@ import copy
 import pytest
 import torch
 
+from dpfrl.perf.flat_params import flat_view, flatten_parameters
 from dpfrl.perf.optim import Adam, RMSprop
 
 
@@ -74,3 +75,88 @@ def test_adam_parameters_and_state_equal_torch_adam_bit_for_bit(options):
     options = {"lr": 1e-2, **options}
     ours, theirs = Adam(ours_p, **options), torch.optim.Adam(torch_p, **options)
     _step_side_by_side(ours, ours_p, theirs, torch_p, steps=25)
+
+
+def _flat_params(seed: int):
+    """:func:`_params` laid out in one buffer, as the trainer lays out a model's parameters."""
+    module = torch.nn.Module()
+    for i, p in enumerate(_params(seed)):
+        module.register_parameter(f"p{i}", p)
+    assert flatten_parameters(module) is not None
+    return list(module.parameters())
+
+
+@pytest.mark.parametrize("kind", ["rmsprop", "adam"])
+def test_parameters_in_one_buffer_step_as_one_tensor_with_torchs_bits(kind, monkeypatch):
+    ours_p, torch_p = _flat_params(4), _params(4)
+    make = (RMSprop, torch.optim.RMSprop) if kind == "rmsprop" else (Adam, torch.optim.Adam)
+    ours, theirs = make[0](ours_p, lr=1e-2, eps=1e-5), make[1](torch_p, lr=1e-2, eps=1e-5)
+    flat_steps = []
+    step_flat = type(ours)._step_flat
+    monkeypatch.setattr(type(ours), "_step_flat", lambda self, *a: flat_steps.append(1) or step_flat(self, *a))
+    for step in range(12):
+        for params in (ours_p, torch_p):
+            for p, g in zip(params, _grads(step, params), strict=True):
+                p.grad = g.clone() if g is not None else torch.zeros_like(p)  # every parameter has a gradient
+        ours.step()
+        theirs.step()
+        assert all(torch.equal(a, b) for a, b in zip(ours_p, torch_p, strict=True)), step
+    assert len(flat_steps) == 12
+    flat = ours.flat_tensors()
+    assert flat is not None and flat[0].numel() == sum(p.numel() for p in ours_p)
+    for a, b in zip(ours_p, torch_p, strict=True):
+        for key, value in theirs.state[b].items():
+            assert torch.equal(ours.state[a][key], value), key
+    # a loaded state (separate tensors) is laid out in one buffer again at the next step, with the same bits
+    ours.load_state_dict(copy.deepcopy(theirs.state_dict()))
+    assert ours.flat_tensors() is None
+    for params in (ours_p, torch_p):
+        for p in params:
+            p.grad = torch.full_like(p, 0.25)
+    ours.step()
+    theirs.step()
+    assert all(torch.equal(a, b) for a, b in zip(ours_p, torch_p, strict=True))
+    assert len(flat_steps) == 13 and ours.flat_tensors() is not None
+
+
+def test_a_parameter_without_a_gradient_steps_the_group_per_tensor_as_torch_does():
+    ours_p, torch_p = _flat_params(5), _params(5)
+    ours, theirs = Adam(ours_p, lr=1e-2), torch.optim.Adam(torch_p, lr=1e-2)
+    _step_side_by_side(ours, ours_p, theirs, torch_p, steps=10)  # parameter 2 lacks a gradient at some steps
+
+
+def test_flatten_parameters_keeps_values_shapes_and_state_dict():
+    module = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Tanh(), torch.nn.Linear(4, 2))
+    before = {k: v.clone() for k, v in module.state_dict().items()}
+    flat = flatten_parameters(module)
+    assert flat is not None and flat.numel() == sum(v.numel() for v in before.values())
+    assert all(torch.equal(module.state_dict()[k], v) for k, v in before.items())
+    assert flat_view(list(module.parameters())) is not None
+    assert flat_view([module[0].weight, module[2].weight]) is None  # not end to end
+    module.load_state_dict({k: v + 1 for k, v in before.items()})  # copies into the views
+    assert torch.equal(flat, torch.cat([(v + 1).reshape(-1) for v in before.values()]))
+    mixed = torch.nn.Linear(2, 2)
+    mixed.bias = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))
+    assert flatten_parameters(mixed) is None
+
+
+def test_clip_grad_norm_equals_torchs_bits():
+    from dpfrl.training.losses import clip_grad_norm
+
+    for max_norm in (0.5, 1e6):  # clipping, and a factor clamped to 1
+        ours_p, torch_p = _params(6), _params(6)
+        for params in (ours_p, torch_p):
+            for p, g in zip(params, _grads(0, params), strict=True):
+                p.grad = None if g is None else g.clone() * 3
+        assert torch.equal(clip_grad_norm(ours_p, max_norm), torch.nn.utils.clip_grad_norm_(torch_p, max_norm))
+        assert all(torch.equal(a.grad, b.grad) for a, b in zip(ours_p, torch_p, strict=True))
+
+
+def test_the_trainer_steps_its_policy_as_one_tensor(tmp_path):
+    from dpfrl.training.trainer import Trainer
+    from tests.helpers import tiny_config
+
+    trainer = Trainer(tiny_config(total_steps=40), tmp_path, progress=False)
+    trainer.update(trainer.collect())
+    flat = trainer.optimizer.flat_tensors()
+    assert flat is not None and flat[0].numel() == sum(p.numel() for p in trainer.model.parameters())

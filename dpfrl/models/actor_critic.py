@@ -229,8 +229,11 @@ class ActorCritic(nn.Module):
     def _dist(self, features: torch.Tensor, validate: bool | None = None):
         """The action distribution of ``features``; ``validate=False`` skips torch's argument checks (the
         update's hot path, whose loss is checked for NaN/inf anyway)."""
-        latent = self.actor[:-1](features)
-        out = self.actor[-1](latent).float()  # fp32 logits / means under autocast
+        *trunk, last = self.actor  # (slicing an nn.Sequential would build a new module per call)
+        latent = features
+        for layer in trunk:
+            latent = layer(latent)
+        out = last(latent).float()  # fp32 logits / means under autocast
         return self.head.dist(out, latent, getattr(self, "log_std", None), validate)
 
     @property

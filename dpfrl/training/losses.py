@@ -12,8 +12,8 @@ from dpfrl.errors import NonFiniteError
 GRAD_CLIPS = ("global", "separate")
 """How the gradient norm is clipped (``AlgoConfig.grad_clip``)."""
 
-__all__ = ["GRAD_CLIPS", "all_finite", "apply_gradients", "auxiliary_terms", "check_finite_state", "largest_magnitude",
-           "masked_mean"]
+__all__ = ["GRAD_CLIPS", "all_finite", "apply_gradients", "auxiliary_terms", "check_finite_state", "clip_grad_norm",
+           "largest_magnitude", "masked_mean"]
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -54,10 +54,10 @@ def apply_gradients(model, optimizer, loss: torch.Tensor, max_grad_norm: float, 
     if grad_clip == "separate":
         critic = {id(p) for p in model.critic_parameters()}
         groups = ([p for p in model.parameters() if id(p) not in critic], list(model.critic_parameters()))
-        norms = [torch.nn.utils.clip_grad_norm_(group, max_grad_norm) for group in groups]
+        norms = [clip_grad_norm(group, max_grad_norm) for group in groups]
         grad_norm = torch.linalg.vector_norm(torch.stack(norms))
     else:
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_grad_norm)
+        grad_norm = clip_grad_norm(list(model.parameters()), max_grad_norm)
     if scaler is not None:
         scaler.step(optimizer)  # skipped when the scaled gradients overflowed
         scaler.update()
@@ -69,7 +69,24 @@ def apply_gradients(model, optimizer, loss: torch.Tensor, max_grad_norm: float, 
     return float(grad_norm)
 
 
+def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
+    """``torch.nn.utils.clip_grad_norm_(params, max_norm)``, the same bits (its norm of the per-tensor norms and its
+    clipping factor) in four operator calls when the gradients share one device and dtype; torch's otherwise."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads or len({(g.device, g.dtype) for g in grads}) > 1 or grads[0].device.type not in ("cpu", "cuda") \
+            or any(g.is_sparse for g in grads):
+        return torch.nn.utils.clip_grad_norm_(params, max_norm)
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2.0)), 2.0)
+    torch._foreach_mul_(grads, torch.clamp(float(max_norm) / (total + 1e-6), max=1.0))
+    return total
+
+
 def _state_tensors(model, optimizer) -> list[torch.Tensor]:
+    """The parameters and the optimiser's floating-point state: its flat buffers where it has them
+    (:mod:`dpfrl.perf.optim`) and they cover the model."""
+    flat = getattr(optimizer, "flat_tensors", lambda: None)()
+    if flat is not None and sum(t.numel() for t in flat[:1]) == sum(p.numel() for p in model.parameters()):
+        return [t for t in flat if t.is_floating_point() and t.numel()]
     tensors = [p.detach() for p in model.parameters()]
     for state in optimizer.state.values():
         tensors.extend(v for v in state.values() if torch.is_tensor(v) and v.is_floating_point() and v.numel())

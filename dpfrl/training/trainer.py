@@ -25,6 +25,7 @@ from dpfrl.envs.factory import make_vec_env
 from dpfrl.envs.state import env_state, load_env_state
 from dpfrl.errors import CheckpointError, ConfigError, NonFiniteError, NonFiniteValueError
 from dpfrl.models.actor_critic import ActorCritic
+from dpfrl.perf.flat_params import flatten_parameters
 from dpfrl.perf.memory import retain_freed_memory
 from dpfrl.perf.optim import Adam, RMSprop
 from dpfrl.training.acting import model_precision
@@ -60,7 +61,11 @@ def resolve_device(name: str) -> torch.device:
 
 
 def build_model(config: TrainConfig, env: gym.vector.VectorEnv, device: torch.device) -> ActorCritic:
-    return ActorCritic(env.single_observation_space, env.single_action_space, config.model).to(device)
+    """The policy on ``device``, its parameters in one buffer (:mod:`dpfrl.perf.flat_params`: the optimiser steps
+    them as one tensor)."""
+    model = ActorCritic(env.single_observation_space, env.single_action_space, config.model).to(device)
+    flatten_parameters(model)
+    return model
 
 
 def make_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.Optimizer:
