@@ -36,21 +36,20 @@ __all__ = ["Adam", "RMSprop"]
 
 
 class _FlatLayout(NamedTuple):
-    """A group stepped as one tensor: its parameters' buffer, one buffer per state quantity, the step counts, and
-    what it was built from (to tell when it no longer holds)."""
+    """A group stepped as one tensor: its parameters' buffer, one buffer per state quantity, one of the step counts
+    (each parameter's ``step`` a 0-dim view of it), and
+    what it was laid out from: the optimiser's state mapping (``load_state_dict`` replaces it) and where each
+    parameter's memory was."""
 
     params: torch.Tensor
     state: dict[str, torch.Tensor]
-    steps: list[torch.Tensor]
+    steps: torch.Tensor
+    state_map: Any
     param_ptrs: list[int]
-    state_views: list[dict[str, torch.Tensor]]
 
     def holds(self, optimizer, params) -> bool:
-        """The group's parameters and state are still the tensors this layout covers."""
-        return (len(params) == len(self.param_ptrs)
-                and all(p.data_ptr() == ptr for p, ptr in zip(params, self.param_ptrs, strict=True))
-                and all(optimizer.state[p].get(k) is v
-                        for p, views in zip(params, self.state_views, strict=True) for k, v in views.items()))
+        """The group's parameters and the optimiser's state are still the ones this layout covers."""
+        return optimizer.state is self.state_map and [p.data_ptr() for p in params] == self.param_ptrs
 
 
 class _ZeroSafeStep:
@@ -79,15 +78,15 @@ class _ZeroSafeStep:
         return loss
 
     def flat_tensors(self) -> list[torch.Tensor] | None:
-        """The parameters, state and step counts as the buffers of the groups' flat layouts, when every group was
-        last stepped flat and still is laid out so; else None."""
+        """The parameters and the state (not the step counts) as the buffers of the groups' flat layouts, when every
+        group was last stepped flat and still is laid out so; else None."""
         layouts = self.__dict__.get("_flat_layouts", {})
         tensors: list[torch.Tensor] = []
         for group in self.param_groups:
             layout = layouts.get(id(group))
             if layout is None or not layout.holds(self, group["params"]):
                 return None
-            tensors.extend([layout.params, *layout.state.values(), *layout.steps])
+            tensors.extend([layout.params, *layout.state.values()])
         return tensors
 
     def _flat_layout(self, group) -> _FlatLayout | None:
@@ -115,6 +114,11 @@ class _ZeroSafeStep:
                 state.update({k: None for k in self._state_keys})
         if len({float(state["step"]) for state in states}) != 1:
             return None
+        steps = flat_view([state["step"] for state in states])
+        if steps is None or any(state["step"].dim() for state in states):
+            steps = torch.stack([state["step"].detach().reshape(()) for state in states])
+            for i, state in enumerate(states):
+                state["step"] = steps[i]
         buffers = {}
         for key in self._state_keys:
             values = [state[key] for state in states]
@@ -130,8 +134,7 @@ class _ZeroSafeStep:
                     state[key] = buffer[offset:offset + p.numel()].view_as(p)
                     offset += p.numel()
             buffers[key] = buffer
-        return _FlatLayout(flat, buffers, [state["step"] for state in states], [p.data_ptr() for p in params],
-                           [{k: state[k] for k in self._state_keys} for state in states])
+        return _FlatLayout(flat, buffers, steps, self.state, [p.data_ptr() for p in params])
 
 
 class RMSprop(_ZeroSafeStep, torch.optim.RMSprop):
@@ -153,7 +156,8 @@ class RMSprop(_ZeroSafeStep, torch.optim.RMSprop):
                          [s["step"] for s in states])
 
     def _step_flat(self, group, layout: _FlatLayout) -> None:
-        self._update(group, [layout.params], [_flat_grad(group["params"])], [layout.state["square_avg"]], layout.steps)
+        self._update(group, [layout.params], [_flat_grad(group["params"])], [layout.state["square_avg"]],
+                     [layout.steps])
 
     def _update(self, group, params, grads, squares, steps) -> None:
         alpha, eps, lr = group["alpha"], group["eps"], float(group["lr"])
@@ -232,7 +236,7 @@ class Adam(_ZeroSafeStep, torch.optim.Adam):
 
     def _step_flat(self, group, layout: _FlatLayout) -> None:
         self._update(group, [layout.params], [_flat_grad(group["params"])], [layout.state["exp_avg"]],
-                     [layout.state["exp_avg_sq"]], layout.steps, float(layout.steps[0]))
+                     [layout.state["exp_avg_sq"]], [layout.steps], float(layout.steps[0]))
 
     def _update(self, group, params, grads, exp_avg, exp_avg_sq, steps, done: float) -> None:
         """One Adam step of ``params`` whose step count was ``done``."""

@@ -43,9 +43,11 @@ def apply_gradients(model, optimizer, loss: torch.Tensor, max_grad_norm: float, 
     the rest each to ``max_grad_norm``. Raises NonFiniteError on NaN/inf: in the loss or the gradient norm
     (before stepping), or in the parameters or optimiser state after the step. With fp16's ``scaler`` the loss is
     scaled before the backward pass and a step whose scaled gradients overflowed is skipped, as GradScaler does."""
-    if not torch.isfinite(loss):
+    if not math.isfinite(float(loss.detach())):
         raise NonFiniteError(f"non-finite loss ({float(loss.detach())})")
-    optimizer.zero_grad(set_to_none=True)
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for p in params:  # optimizer.zero_grad(set_to_none=True), without its profiling hooks
+        p.grad = None
     if scaler is not None:
         scaler.scale(loss).backward()
         scaler.unscale_(optimizer)
@@ -57,16 +59,17 @@ def apply_gradients(model, optimizer, loss: torch.Tensor, max_grad_norm: float, 
         norms = [clip_grad_norm(group, max_grad_norm) for group in groups]
         grad_norm = torch.linalg.vector_norm(torch.stack(norms))
     else:
-        grad_norm = clip_grad_norm(list(model.parameters()), max_grad_norm)
+        grad_norm = clip_grad_norm(params, max_grad_norm)
+    norm = float(grad_norm)
     if scaler is not None:
         scaler.step(optimizer)  # skipped when the scaled gradients overflowed
         scaler.update()
-    elif not torch.isfinite(grad_norm):
-        raise NonFiniteError(f"non-finite gradient norm ({float(grad_norm)})")
+    elif not math.isfinite(norm):
+        raise NonFiniteError(f"non-finite gradient norm ({norm})")
     else:
         optimizer.step()
     check_finite_state(model, optimizer)
-    return float(grad_norm)
+    return norm
 
 
 def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
@@ -82,11 +85,11 @@ def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
 
 
 def _state_tensors(model, optimizer) -> list[torch.Tensor]:
-    """The parameters and the optimiser's floating-point state: its flat buffers where it has them
-    (:mod:`dpfrl.perf.optim`) and they cover the model."""
+    """The parameters and the optimiser's floating-point state; where the optimiser keeps them in flat buffers
+    (:mod:`dpfrl.perf.optim`), those buffers: its parameters and state, all that a step changes."""
     flat = getattr(optimizer, "flat_tensors", lambda: None)()
-    if flat is not None and sum(t.numel() for t in flat[:1]) == sum(p.numel() for p in model.parameters()):
-        return [t for t in flat if t.is_floating_point() and t.numel()]
+    if flat is not None:
+        return [t for t in flat if t.numel()]
     tensors = [p.detach() for p in model.parameters()]
     for state in optimizer.state.values():
         tensors.extend(v for v in state.values() if torch.is_tensor(v) and v.is_floating_point() and v.numel())
@@ -121,9 +124,9 @@ def all_finite(tensors: list[torch.Tensor]) -> bool:
 
 def check_finite_state(model, optimizer=None) -> None:
     """Raise NonFiniteError when a parameter or an optimiser state tensor holds NaN or inf."""
-    params = [p.detach() for p in model.parameters()]
-    if all_finite(params if optimizer is None else _state_tensors(model, optimizer)):
+    if all_finite([p.detach() for p in model.parameters()] if optimizer is None else _state_tensors(model, optimizer)):
         return
+    params = [p.detach() for p in model.parameters()]
     if not all_finite(params):
         raise NonFiniteError(f"non-finite parameters (max |x| = {largest_magnitude(params)})")
     raise NonFiniteError("non-finite optimizer state")
