@@ -7,6 +7,8 @@ The other commit is checked out into a temporary git worktree (removed at the en
 ``python -m dpfrl.experiments.cli bench ARGS`` once in each tree (this checkout first, then the other, in turn), so
 that a machine whose speed drifts weighs both alike. It prints, per model, every round's end-to-end agent steps/s
 of both trees, their totals' ratio, and writes them as JSON with ``--json`` (an existing file is refused).
+``--cpu`` measures agent steps per CPU second of training instead (``benchmarks/cpu_rate.py``, this checkout's
+script run on each tree's library), the figure to use on a machine shared with other jobs.
 """
 
 from __future__ import annotations
@@ -23,7 +25,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _bench(tree: Path, args: list[str]) -> dict:
+def _bench(tree: Path, args: list[str], cpu: bool = False) -> dict:
+    if cpu:  # this checkout's measuring script, the tree's library
+        env = {**os.environ, "PYTHONPATH": str(tree)}
+        done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "cpu_rate.py"), *args], cwd=tree, env=env,
+                              check=True, capture_output=True, text=True)
+        return {"results": {m: {"end_to_end_sps": r["cpu_sps"]}
+                            for m, r in json.loads(done.stdout.strip().splitlines()[-1])["results"].items()}}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
         env = {**os.environ, "PYTHONPATH": str(tree)}
@@ -37,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rev", required=True, help="the commit to compare against")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--cpu", action="store_true",
+                        help="compare agent steps per CPU second of training (benchmarks/cpu_rate.py, which takes "
+                             "--preset, --models, --seconds and --set) instead of dpfrl bench's wall-clock rate")
     parser.add_argument("bench_args", nargs=argparse.REMAINDER, help="-- then the arguments of dpfrl bench")
     args = parser.parse_args(argv)
     bench_args = args.bench_args[1:] if args.bench_args[:1] == ["--"] else args.bench_args
@@ -56,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for _ in range(args.rounds):
                 for name, tree in (("this", ROOT), ("other", other)):
-                    for model, r in _bench(tree, bench_args)["results"].items():
+                    for model, r in _bench(tree, bench_args, args.cpu)["results"].items():
                         rates.setdefault(model, {"this": [], "other": []})[name].append(r["end_to_end_sps"])
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False)
@@ -65,11 +76,13 @@ def main(argv: list[str] | None = None) -> int:
         this, other_rates = statistics.mean(both["this"]), statistics.mean(both["other"])
         summary[model] = {"this_sps": both["this"], "other_sps": both["other"], "this_mean": this,
                           "other_mean": other_rates, "ratio": this / other_rates}
-        print(f"{model}: this {this:.0f} steps/s {[round(x) for x in both['this']]}, {args.rev} {other_rates:.0f} "
-              f"steps/s {[round(x) for x in both['other']]}: {this / other_rates:.2f}x")
+        unit = "steps per CPU second" if args.cpu else "steps/s"
+        print(f"{model}: this {this:.0f} {unit} {[round(x) for x in both['this']]}, {args.rev} {other_rates:.0f} "
+              f"{unit} {[round(x) for x in both['other']]}: {this / other_rates:.2f}x")
     if args.json is not None:
         args.json.write_text(json.dumps({"this": head, "other": commit.stdout.strip(), "bench_args": bench_args,
-                                         "rounds": args.rounds, "results": summary}, indent=2) + "\n")
+                                         "rounds": args.rounds, "measure": "cpu_sps" if args.cpu else "end_to_end_sps",
+                                         "results": summary}, indent=2) + "\n")
     return 0
 
 

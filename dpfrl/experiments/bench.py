@@ -4,9 +4,10 @@ update's forward/backward) and end-to-end training, for each model kind (and eac
 goes (env, acting, the update's forward pass, its backward pass, the optimiser).
 
 Each figure is agent steps (summed over envs) per second of wall time, measured over ``seconds`` after a
-warm-up iteration; with ``rounds`` N the three measurements take turns in N rounds of ``seconds / N`` each
-(this machine's speed drifts by up to 2x within minutes; turns keep the ratios fair). Policy-only replays
-one stored rollout through the same acting and update code the trainer runs, without stepping the env.
+warm-up iteration (end to end also per second of the process's CPU time, ``end_to_end_cpu_sps``); with
+``rounds`` N the three measurements take turns in N rounds of ``seconds / N`` each (this machine's speed drifts by
+up to 2x within minutes; turns keep the ratios fair). Policy-only replays one stored rollout through the same
+acting and update code the trainer runs, without stepping the env.
 """
 
 from __future__ import annotations
@@ -36,24 +37,33 @@ class _Phase:
     """One measured workload: ``fn`` runs ``steps_per_call`` agent steps; time adds up over the rounds."""
 
     def __init__(self, fn, steps_per_call: int):
-        self.fn, self.steps_per_call, self.calls, self.seconds = fn, steps_per_call, 0, 0.0
+        self.fn, self.steps_per_call, self.calls, self.seconds, self.cpu_seconds = fn, steps_per_call, 0, 0.0, 0.0
         self.rounds: list[float] = []
+        self.cpu_rounds: list[float] = []
 
     def run(self, seconds: float) -> None:
         self.fn()  # warm-up, not timed
-        calls, start = 0, time.perf_counter()
+        calls, start, cpu_start = 0, time.perf_counter(), time.process_time()
         while True:
             self.fn()
             calls += 1
             elapsed = time.perf_counter() - start
             if elapsed >= seconds:
                 break
-        self.calls, self.seconds = self.calls + calls, self.seconds + elapsed
+        cpu = max(time.process_time() - cpu_start, 1e-9)
+        self.calls, self.seconds, self.cpu_seconds = self.calls + calls, self.seconds + elapsed, self.cpu_seconds + cpu
         self.rounds.append(calls * self.steps_per_call / elapsed)
+        self.cpu_rounds.append(calls * self.steps_per_call / cpu)
 
     @property
     def rate(self) -> float:
         return self.calls * self.steps_per_call / self.seconds
+
+    @property
+    def cpu_rate(self) -> float:
+        """Agent steps per second of this process's CPU time (all its threads): on a machine shared with other
+        jobs, the figure that waiting for a core does not lower."""
+        return self.calls * self.steps_per_call / self.cpu_seconds
 
 
 def _env_only(trainer) -> _Phase:
@@ -194,7 +204,9 @@ class _Variant:
             "end_to_end_over_env_only": train_sps / env_sps,
             "end_to_end_over_policy_only": train_sps / policy_sps,
             "end_to_end_over_slower": train_sps / min(env_sps, policy_sps),
+            "end_to_end_cpu_sps": self.phases["end_to_end_sps"].cpu_rate,
             "per_round": [{name: phase.rounds[r] for name, phase in self.phases.items()} for r in range(rounds)],
+            "end_to_end_cpu_per_round": self.phases["end_to_end_sps"].cpu_rounds,
             "config": {"num_envs": self.config.algo.num_envs, "num_steps": self.config.algo.num_steps,
                        "bptt_steps": self.config.algo.bptt_steps, "algo": self.config.algo.name,
                        "hidden_size": self.config.model.hidden_size,
