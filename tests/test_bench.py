@@ -10,6 +10,7 @@ def test_bench_reports_all_figures():
         for key in ("env_only_sps", "policy_only_sps", "end_to_end_sps"):
             assert r[key] > 0
         assert abs(r["end_to_end_over_env_only"] - r["end_to_end_sps"] / r["env_only_sps"]) < 1e-9
+        assert r["end_to_end_cpu_sps"] > 0 and len(r["end_to_end_cpu_per_round"]) == 1
 
 
 def test_bench_rounds_take_turns_and_add_up():
@@ -68,3 +69,16 @@ def test_policy_only_replays_in_the_trainers_precision(monkeypatch):
     monkeypatch.setattr(bench.Collector, "__init__", recording)
     run_bench("cue-memory", ["gru"], 0.1, {"torch_threads": 1, "precision": "bf16"}, rounds=1)
     assert seen == ["bf16", "bf16"]  # the trainer's collector and the replay's
+
+
+def test_cpu_rate_script_reports_steps_per_cpu_second_and_refuses_bad_flags(capsys):
+    import json
+
+    from tests.helpers import load_benchmark
+
+    script = load_benchmark("cpu_rate")
+    assert script.main(["--preset", "cue-memory", "--models", "gru", "--seconds", "0.2", "--set", "torch_threads=1"]) == 0
+    rates = json.loads(capsys.readouterr().out)["results"]["gru"]
+    assert rates["cpu_sps"] > 0 and rates["wall_sps"] > 0
+    assert script.main(["--preset", "cue-memory", "--models", "gru", "--set", "torch_threads"]) == 2
+    assert "expected KEY=VALUE" in capsys.readouterr().err
