@@ -46,17 +46,18 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().numpy()
 
 
-def _sigmoid_(a: np.ndarray) -> None:
-    """The logistic function of ``a`` in place, as ``(1 + tanh(a / 2)) / 2``."""
-    np.multiply(a, 0.5, out=a)
+def _tanh_gates_(a: np.ndarray, scale, shift) -> None:
+    """``tanh(a scale) scale + shift`` in place: the logistic function where ``scale = shift = 1/2``
+    (``(1 + tanh(a / 2)) / 2``), tanh where ``scale = 1, shift = 0``; scalars or one value per unit."""
+    np.multiply(a, scale, out=a)
     np.tanh(a, out=a)
-    np.multiply(a, 0.5, out=a)
-    np.add(a, 0.5, out=a)
+    np.multiply(a, scale, out=a)
+    np.add(a, shift, out=a)
 
 
 def _lstm_gate_scale(hid: int, dtype) -> tuple[np.ndarray, np.ndarray]:
-    """``s`` and ``s0`` with ``tanh(x s) s + s0`` the logistic of the i, f and o gates (``s = 1/2``, ``s0 = 1/2``)
-    and tanh of the g gate (``s = 1``, ``s0 = 0``)."""
+    """:func:`_tanh_gates_`'s ``scale`` and ``shift`` for an LSTM's gates in torch's order i, f, g, o: the logistic
+    of i, f and o, tanh of g."""
     scale = np.full(4 * hid, 0.5, dtype=dtype)
     scale[2 * hid:3 * hid] = 1.0
     return scale, np.where(scale == 1.0, 0.0, 0.5).astype(dtype)
@@ -95,7 +96,7 @@ class _GRUScan(torch.autograd.Function):
                 h.reset(keep_a[t])
             torch.addmm(b_hh, h.t, w_hh_t, out=gh_l[t])
             a = np.add(gi[t, :, :2 * hid], gh_a[t, :, :2 * hid], out=rz_a[t])
-            _sigmoid_(a)  # [r, z]
+            _tanh_gates_(a, 0.5, 0.5)  # the logistic of [r, z]
             c = np.multiply(a[:, :hid], gh_a[t, :, 2 * hid:], out=n_a[t])
             np.add(c, gi[t, :, 2 * hid:], out=c)
             np.tanh(c, out=c)
@@ -155,11 +156,8 @@ class _LSTMScan(torch.autograd.Function):
                 h.reset(keep_a[t])
                 c.reset(keep_a[t])
             torch.addmm(gx_l[t], h.t, w_hh_t, out=gates_l[t])
-            g = gates_a[t]  # torch's gate order: i, f, g, o; the logistic of i, f, o and tanh of g in one pass
-            np.multiply(g, scale, out=g)
-            np.tanh(g, out=g)
-            np.multiply(g, scale, out=g)
-            np.add(g, shift, out=g)
+            g = gates_a[t]  # torch's gate order: i, f, g, o
+            _tanh_gates_(g, scale, shift)
             c_t = np.multiply(g[:, hid:2 * hid], c.a, out=c_a[t])  # c' = f c + i g
             np.multiply(g[:, :hid], g[:, 2 * hid:3 * hid], out=ig)
             np.add(c_t, ig, out=c_t)
