@@ -16,6 +16,11 @@ operators' dispatch rather than its arithmetic. The loops therefore run it on Nu
 to ``torch.set_num_threads``. The logistic function is evaluated as ``(1 + tanh(x / 2)) / 2``, which never
 overflows (for the LSTM, with its g gate's tanh, in one pass over all four gates).
 
+Where a C compiler is at hand, both loops run in C instead (:mod:`dpfrl.perf.native`, ``rnn_kernels.c``), for
+cells of up to :data:`NATIVE_MAX_UNITS` units: one call per pass with no Python per step; its own matmul and
+exp, so the result equals the NumPy loops' up to float rounding. Larger cells keep torch's matmuls (its BLAS is
+faster there); ``DPFRL_NATIVE=0`` or ``native=False`` keeps the NumPy loops.
+
 The state is multiplied by ``keep [T, B]`` (0 where an episode starts, 1 elsewhere) before each step, so the scan
 equals the step loop ``h = cell(x_t, h * keep_t)`` (:mod:`dpfrl.networks.fused_rnn`) up to float rounding. The
 equations and gate orders are torch's ``nn.GRUCell`` and ``nn.LSTMCell``. The scan runs in float32 (under autocast
@@ -28,7 +33,12 @@ import numpy as np
 import torch
 from torch.autograd.function import once_differentiable
 
-__all__ = ["gru_scan", "lstm_scan"]
+from dpfrl.perf.native import as_pointer, rnn_kernels
+
+__all__ = ["NATIVE_MAX_UNITS", "gru_scan", "lstm_scan", "native_scan_available"]
+
+NATIVE_MAX_UNITS = 128
+"""The largest cell the C loops run; above it, torch's matmuls (its BLAS) beat the loops' own."""
 
 
 def _resets(keep: torch.Tensor) -> list[bool]:
@@ -201,6 +211,86 @@ class _LSTMScan(torch.autograd.Function):
         return d_x, carry_h, torch.from_numpy(carry_c), None, d_w_ih, d_w_hh, d_b, d_b
 
 
+class _GRUNative(torch.autograd.Function):
+    """:class:`_GRUScan` with both per-step loops in C (:mod:`dpfrl.perf.native`)."""
+
+    @staticmethod
+    def forward(ctx, x, h0, keep, w_ih, w_hh, b_ih, b_hh):
+        t_len, b = keep.shape
+        hid = w_hh.shape[1]
+        gi = torch.addmm(b_ih, x.reshape(t_len * b, -1), w_ih.t())
+        prev, rz, n, gh_n, out = (x.new_empty(t_len, b, k * hid) for k in (1, 2, 1, 1, 1))
+        scratch, w_hh_t = x.new_empty(b, 3 * hid), w_hh.detach().t().contiguous()
+        _kernel("gru_forward", x)(t_len, b, hid, *map(as_pointer, (gi, w_hh_t, b_hh, h0, keep, prev, rz, n, gh_n,
+                                                                    out, scratch)))
+        ctx.save_for_backward(x, keep, w_ih, w_hh, prev, rz, n, gh_n)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        x, keep, w_ih, w_hh, prev, rz, n, gh_n = ctx.saved_tensors
+        t_len, b, hid = prev.shape
+        d_gi, d_gh, carry = x.new_empty(t_len, b, 3 * hid), x.new_empty(t_len, b, 3 * hid), x.new_zeros(b, hid)
+        _kernel("gru_backward", x)(t_len, b, hid, *map(as_pointer, (grad_out.contiguous(), prev, rz, n, gh_n,
+                                                                     w_hh, keep, d_gi, d_gh, carry)))
+        flat_gi, flat_gh = d_gi.view(t_len * b, -1), d_gh.view(t_len * b, -1)
+        d_x = (flat_gi @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
+        d_w_ih = flat_gi.t() @ x.reshape(t_len * b, -1)
+        d_w_hh = flat_gh.t() @ prev.view(t_len * b, hid)
+        return d_x, carry, None, d_w_ih, d_w_hh, flat_gi.sum(0), flat_gh.sum(0)
+
+
+class _LSTMNative(torch.autograd.Function):
+    """:class:`_LSTMScan` with both per-step loops in C (:mod:`dpfrl.perf.native`)."""
+
+    @staticmethod
+    def forward(ctx, x, h0, c0, keep, w_ih, w_hh, b_ih, b_hh):
+        t_len, b = keep.shape
+        hid = w_hh.shape[1]
+        gx = torch.addmm(b_ih + b_hh, x.reshape(t_len * b, -1), w_ih.t())
+        prev_h, prev_c, c_all, tanh_c, out = (x.new_empty(t_len, b, hid) for _ in range(5))
+        gates, scratch, w_hh_t = x.new_empty(t_len, b, 4 * hid), x.new_empty(b, 4 * hid), w_hh.detach().t().contiguous()
+        _kernel("lstm_forward", x)(t_len, b, hid, *map(as_pointer, (gx, w_hh_t, h0, c0, keep, prev_h, prev_c, gates,
+                                                                     c_all, tanh_c, out, scratch)))
+        ctx.save_for_backward(x, keep, w_ih, w_hh, prev_h, prev_c, gates, tanh_c)
+        return out, c_all[-1].clone()
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out, grad_c_last):
+        x, keep, w_ih, w_hh, prev_h, prev_c, gates, tanh_c = ctx.saved_tensors
+        t_len, b, hid = prev_h.shape
+        d_pre, carry_h, carry_c = x.new_empty(t_len, b, 4 * hid), x.new_zeros(b, hid), grad_c_last.contiguous().clone()
+        _kernel("lstm_backward", x)(t_len, b, hid, *map(as_pointer, (grad_out.contiguous(), prev_c, gates, tanh_c,
+                                                                      w_hh, keep, d_pre, carry_h, carry_c)))
+        flat = d_pre.view(t_len * b, -1)
+        d_x = (flat @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
+        d_w_ih = flat.t() @ x.reshape(t_len * b, -1)
+        d_w_hh = flat.t() @ prev_h.view(t_len * b, hid)
+        d_b = flat.sum(0)
+        return d_x, carry_h, carry_c, None, d_w_ih, d_w_hh, d_b, d_b
+
+
+def _kernel(name: str, x: torch.Tensor):
+    """The C loop ``name`` for ``x``'s dtype."""
+    return getattr(rnn_kernels(), f"{name}_{'f64' if x.dtype == torch.float64 else 'f32'}")
+
+
+def native_scan_available() -> bool:
+    """Whether the scans can run their loops in C (a C compiler is at hand; :mod:`dpfrl.perf.native`)."""
+    return rnn_kernels() is not None
+
+
+def _use_native(hid: int, native: bool | None) -> bool:
+    """``native``: True or False forces the choice; None: C loops for cells up to :data:`NATIVE_MAX_UNITS`."""
+    if native is None:
+        return hid <= NATIVE_MAX_UNITS and native_scan_available()
+    if native and not native_scan_available():
+        raise RuntimeError("the native RNN scan needs a C compiler (cc, gcc or clang, or $CC) and DPFRL_NATIVE unset")
+    return native
+
+
 def _cpu_float(*tensors: torch.Tensor) -> list[torch.Tensor]:
     """``tensors`` as contiguous float32 (float64 stays float64)."""
     return [(t if t.dtype == torch.float64 else t.float()).contiguous() for t in tensors]
@@ -211,20 +301,25 @@ def _refuse_off_cpu(x: torch.Tensor) -> None:
         raise ValueError(f"the RNN scan runs on a CPU, not {x.device.type}; use fused_rnn(method='kernel') there")
 
 
-def gru_scan(cell: torch.nn.GRUCell, x: torch.Tensor, h0: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+def gru_scan(cell: torch.nn.GRUCell, x: torch.Tensor, h0: torch.Tensor, keep: torch.Tensor,
+             native: bool | None = None) -> torch.Tensor:
     """The GRU ``cell`` over ``x [T, B, D]`` from ``h0 [B, H]``, the state multiplied by ``keep [T, B]`` before
-    each step; the hidden states of every step ``[T, B, H]``. CPU tensors only."""
+    each step; the hidden states of every step ``[T, B, H]``. CPU tensors only. ``native``: run the loops in C
+    (True), on NumPy (False), or choose by the cell's size and a compiler's presence (None)."""
     _refuse_off_cpu(x)
+    scan = _GRUNative if _use_native(cell.hidden_size, native) else _GRUScan
     with torch.autocast("cpu", enabled=False):
         args = _cpu_float(x, h0, keep, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
-        return _GRUScan.apply(*args)
+        return scan.apply(*args)
 
 
 def lstm_scan(cell: torch.nn.LSTMCell, x: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor,
-              keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+              keep: torch.Tensor, native: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The LSTM ``cell`` over ``x [T, B, D]`` from ``(h0, c0)``, the state multiplied by ``keep [T, B]`` before
-    each step; the hidden states of every step ``[T, B, H]`` and the last cell state ``[B, H]``. CPU tensors only."""
+    each step; the hidden states of every step ``[T, B, H]`` and the last cell state ``[B, H]``. CPU tensors only.
+    ``native``: as for :func:`gru_scan`."""
     _refuse_off_cpu(x)
+    scan = _LSTMNative if _use_native(cell.hidden_size, native) else _LSTMScan
     with torch.autocast("cpu", enabled=False):
         args = _cpu_float(x, h0, c0, keep, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
-        return _LSTMScan.apply(*args)
+        return scan.apply(*args)

@@ -1,0 +1,197 @@
+/* The per-step loops of a GRU or LSTM cell scanned over a stored sequence with episode resets, forward and
+ * backward, for dpfrl.networks.rnn_scan. Plain C, no dependencies: dpfrl.perf.native compiles it with the
+ * system's C compiler and calls it through ctypes on the tensors' memory (C-contiguous, row-major).
+ *
+ * Shapes: T steps, B envs, H units. The state each step starts from is the previous step's output times
+ * keep[t, b] (0 where an episode starts). Gate orders are torch's: GRU r, z, n; LSTM i, f, g, o. The input
+ * projections of all steps (x W_ih^T + b_ih, and for the LSTM + b_hh) come in precomputed, and the weight
+ * gradients are left to the caller (one matmul each over all steps); these loops hold only what is sequential.
+ *
+ * float32 evaluates exp with a polynomial the compiler can vectorise (Cephes' expf coefficients, a few ulp);
+ * float64 calls libm's exp. The logistic is 1 / (1 + exp(-x)) and tanh(x) = 2 / (1 + exp(-2x)) - 1; a NaN input
+ * gives a NaN. Built with -fno-trapping-math (no floating-point exceptions are relied on), without -ffast-math.
+ */
+#include <math.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <string.h>
+
+static inline float exp_f32(float x) {
+    float c = x < -87.0f ? -87.0f : x;
+    c = c > 88.0f ? 88.0f : c;
+    float k = floorf(c * 1.44269504088896341f + 0.5f);
+    float r = c - k * 0.693359375f + k * 2.12194440e-4f;
+    float p = 1.9875691500E-4f;
+    p = p * r + 1.3981999507E-3f;
+    p = p * r + 8.3334519073E-3f;
+    p = p * r + 4.1665795894E-2f;
+    p = p * r + 1.6666665459E-1f;
+    p = p * r + 5.0000001201E-1f;
+    p = p * r * r + r + 1.0f;
+    int32_t bits = ((int32_t)k + 127) << 23;
+    float scale;
+    memcpy(&scale, &bits, sizeof scale);
+    return x != x ? x : p * scale;
+}
+
+static inline double exp_f64(double x) { return exp(x); }
+
+#define DEFINE_KERNELS(T_, SUFFIX, EXP)                                                                            \
+    static inline T_ sigmoid_##SUFFIX(T_ x) { return (T_)1 / ((T_)1 + EXP(-x)); }                                   \
+    static inline T_ tanh_##SUFFIX(T_ x) { return (T_)2 / ((T_)1 + EXP((T_)-2 * x)) - (T_)1; }                     \
+                                                                                                                   \
+    /* acc[B, G] = bias + a[B, K] @ w_t[K, G] (bias may be NULL) */                                                \
+    static void matmul_##SUFFIX(int rows, int k_len, int g_len, const T_ *restrict a, const T_ *restrict w_t,      \
+                                const T_ *restrict bias, T_ *restrict acc) {                                       \
+        for (int b = 0; b < rows; b++) {                                                                           \
+            T_ *restrict out = acc + (size_t)b * g_len;                                                            \
+            if (bias) memcpy(out, bias, sizeof(T_) * g_len);                                                       \
+            else memset(out, 0, sizeof(T_) * g_len);                                                               \
+            for (int k = 0; k < k_len; k++) {                                                                      \
+                T_ ak = a[(size_t)b * k_len + k];                                                                  \
+                const T_ *restrict w = w_t + (size_t)k * g_len;                                                    \
+                for (int j = 0; j < g_len; j++) out[j] += ak * w[j];                                               \
+            }                                                                                                      \
+        }                                                                                                          \
+    }                                                                                                              \
+                                                                                                                   \
+    /* the step's start states: prev[b] = last[b] * keep[b] */                                                     \
+    static void start_##SUFFIX(int B, int H, const T_ *restrict last, const T_ *restrict keep, T_ *restrict prev) { \
+        for (int b = 0; b < B; b++)                                                                                \
+            for (int k = 0; k < H; k++) prev[(size_t)b * H + k] = last[(size_t)b * H + k] * keep[b];               \
+    }                                                                                                              \
+                                                                                                                   \
+    /* carry[b] *= keep[b] where an episode starts */                                                              \
+    static void reset_##SUFFIX(int B, int H, const T_ *restrict keep, T_ *restrict carry) {                        \
+        for (int b = 0; b < B; b++)                                                                                \
+            if (keep[b] != (T_)1)                                                                                  \
+                for (int k = 0; k < H; k++) carry[(size_t)b * H + k] *= keep[b];                                   \
+    }                                                                                                              \
+                                                                                                                   \
+    /* GRU forward. gi [T,B,3H] input projections; whh_t [H,3H]; bhh [3H]; h0 [B,H]; keep [T,B].                 \
+     * Writes prev [T,B,H] (start states), rz [T,B,2H] (logistic of r, z), n [T,B,H], ghn [T,B,H] (the n part of  \
+     * the recurrent projection), out [T,B,H]; gh [B,3H] is scratch. */                                            \
+    void gru_forward_##SUFFIX(int T, int B, int H, const T_ *gi, const T_ *whh_t, const T_ *bhh, const T_ *h0,    \
+                              const T_ *keep, T_ *prev, T_ *rz, T_ *n, T_ *ghn, T_ *out, T_ *gh) {                 \
+        int G = 3 * H;                                                                                             \
+        for (int t = 0; t < T; t++) {                                                                              \
+            size_t s = (size_t)t * B;                                                                              \
+            T_ *restrict pv = prev + s * H;                                                                        \
+            start_##SUFFIX(B, H, t == 0 ? h0 : out + (s - B) * H, keep + s, pv);                                   \
+            matmul_##SUFFIX(B, H, G, pv, whh_t, bhh, gh);                                                          \
+            for (int b = 0; b < B; b++) {                                                                          \
+                const T_ *restrict g = gi + (s + b) * G, *restrict hg = gh + (size_t)b * G;                        \
+                const T_ *restrict p = pv + (size_t)b * H;                                                         \
+                T_ *restrict r = rz + (s + b) * 2 * H, *restrict nb = n + (s + b) * H;                             \
+                T_ *restrict gn = ghn + (s + b) * H, *restrict o = out + (s + b) * H;                              \
+                for (int j = 0; j < 2 * H; j++) r[j] = sigmoid_##SUFFIX(g[j] + hg[j]);                             \
+                for (int k = 0; k < H; k++) gn[k] = hg[2 * H + k];                                                 \
+                for (int k = 0; k < H; k++) nb[k] = tanh_##SUFFIX(g[2 * H + k] + r[k] * gn[k]);                    \
+                for (int k = 0; k < H; k++) o[k] = nb[k] + r[H + k] * (p[k] - nb[k]);                              \
+            }                                                                                                      \
+        }                                                                                                          \
+    }                                                                                                              \
+                                                                                                                   \
+    /* GRU backward from the forward's saved arrays. grad [T,B,H] the outputs' gradient; whh [3H,H].              \
+     * Writes dgi [T,B,3H] (gradient of the input projections), dgh [T,B,3H] (of the recurrent projections),      \
+     * carry [B,H] (in: zeros; out: the gradient of h0). */                                                        \
+    void gru_backward_##SUFFIX(int T, int B, int H, const T_ *grad, const T_ *prev, const T_ *rz, const T_ *n,    \
+                               const T_ *ghn, const T_ *whh, const T_ *keep, T_ *dgi, T_ *dgh, T_ *carry) {        \
+        int G = 3 * H;                                                                                             \
+        for (int t = T - 1; t >= 0; t--) {                                                                         \
+            size_t s = (size_t)t * B;                                                                              \
+            for (int b = 0; b < B; b++) {                                                                          \
+                T_ *restrict c = carry + (size_t)b * H;                                                            \
+                const T_ *restrict gr = grad + (s + b) * H, *restrict p = prev + (s + b) * H;                      \
+                const T_ *restrict r = rz + (s + b) * 2 * H, *restrict z = r + H;                                  \
+                const T_ *restrict nb = n + (s + b) * H, *restrict gn = ghn + (s + b) * H;                         \
+                T_ *restrict di = dgi + (s + b) * G, *restrict dg = dgh + (s + b) * G;                             \
+                for (int k = 0; k < H; k++) {                                                                      \
+                    T_ dh = gr[k] + c[k];                                                                          \
+                    T_ dan = dh * ((T_)1 - z[k]) * ((T_)1 - nb[k] * nb[k]);                                        \
+                    T_ dr = dan * gn[k] * r[k] * ((T_)1 - r[k]);                                                   \
+                    T_ dz = dh * (p[k] - nb[k]) * z[k] * ((T_)1 - z[k]);                                           \
+                    di[k] = dr;                                                                                    \
+                    di[H + k] = dz;                                                                                \
+                    di[2 * H + k] = dan;                                                                           \
+                    dg[k] = dr;                                                                                    \
+                    dg[H + k] = dz;                                                                                \
+                    dg[2 * H + k] = dan * r[k];                                                                    \
+                    c[k] = dh * z[k];                                                                              \
+                }                                                                                                  \
+                for (int j = 0; j < G; j++) {                                                                      \
+                    T_ dj = dg[j];                                                                                 \
+                    const T_ *restrict w = whh + (size_t)j * H;                                                    \
+                    for (int k = 0; k < H; k++) c[k] += dj * w[k];                                                 \
+                }                                                                                                  \
+            }                                                                                                      \
+            reset_##SUFFIX(B, H, keep + s, carry);                                                                 \
+        }                                                                                                          \
+    }                                                                                                              \
+                                                                                                                   \
+    /* LSTM forward. gx [T,B,4H] input projections with both biases; whh_t [H,4H]; h0, c0 [B,H]; keep [T,B].     \
+     * Writes prev_h, prev_c [T,B,H] (start states), gates [T,B,4H] (activated i, f, g, o), c_all [T,B,H],        \
+     * tanh_c [T,B,H], out [T,B,H]; pre [B,4H] is scratch. */                                                      \
+    void lstm_forward_##SUFFIX(int T, int B, int H, const T_ *gx, const T_ *whh_t, const T_ *h0, const T_ *c0,    \
+                               const T_ *keep, T_ *prev_h, T_ *prev_c, T_ *gates, T_ *c_all, T_ *tanh_c,           \
+                               T_ *out, T_ *pre) {                                                                 \
+        int G = 4 * H;                                                                                             \
+        for (int t = 0; t < T; t++) {                                                                              \
+            size_t s = (size_t)t * B;                                                                              \
+            T_ *restrict ph = prev_h + s * H, *restrict pc = prev_c + s * H;                                       \
+            start_##SUFFIX(B, H, t == 0 ? h0 : out + (s - B) * H, keep + s, ph);                                   \
+            start_##SUFFIX(B, H, t == 0 ? c0 : c_all + (s - B) * H, keep + s, pc);                                 \
+            matmul_##SUFFIX(B, H, G, ph, whh_t, NULL, pre);                                                        \
+            for (int b = 0; b < B; b++) {                                                                          \
+                const T_ *restrict x = gx + (s + b) * G, *restrict hg = pre + (size_t)b * G;                       \
+                const T_ *restrict cp = pc + (size_t)b * H;                                                        \
+                T_ *restrict g = gates + (s + b) * G, *restrict cb = c_all + (s + b) * H;                          \
+                T_ *restrict tc = tanh_c + (s + b) * H, *restrict o = out + (s + b) * H;                           \
+                for (int j = 0; j < 2 * H; j++) g[j] = sigmoid_##SUFFIX(x[j] + hg[j]);                             \
+                for (int j = 2 * H; j < 3 * H; j++) g[j] = tanh_##SUFFIX(x[j] + hg[j]);                            \
+                for (int j = 3 * H; j < G; j++) g[j] = sigmoid_##SUFFIX(x[j] + hg[j]);                             \
+                for (int k = 0; k < H; k++) cb[k] = g[H + k] * cp[k] + g[k] * g[2 * H + k];                        \
+                for (int k = 0; k < H; k++) tc[k] = tanh_##SUFFIX(cb[k]);                                          \
+                for (int k = 0; k < H; k++) o[k] = g[3 * H + k] * tc[k];                                           \
+            }                                                                                                      \
+        }                                                                                                          \
+    }                                                                                                              \
+                                                                                                                   \
+    /* LSTM backward. grad [T,B,H]; whh [4H,H]. Writes d_pre [T,B,4H] (gradient of the gates' pre-activations);   \
+     * carry_h [B,H] (in: zeros; out: the gradient of h0), carry_c [B,H] (in: the last cell state's gradient;     \
+     * out: the gradient of c0). */                                                                                \
+    void lstm_backward_##SUFFIX(int T, int B, int H, const T_ *grad, const T_ *prev_c, const T_ *gates,           \
+                                const T_ *tanh_c, const T_ *whh, const T_ *keep, T_ *d_pre, T_ *carry_h,          \
+                                T_ *carry_c) {                                                                     \
+        int G = 4 * H;                                                                                             \
+        for (int t = T - 1; t >= 0; t--) {                                                                         \
+            size_t s = (size_t)t * B;                                                                              \
+            for (int b = 0; b < B; b++) {                                                                          \
+                T_ *restrict ch = carry_h + (size_t)b * H, *restrict cc = carry_c + (size_t)b * H;                 \
+                const T_ *restrict gr = grad + (s + b) * H, *restrict cp = prev_c + (s + b) * H;                   \
+                const T_ *restrict g = gates + (s + b) * G, *restrict tc = tanh_c + (s + b) * H;                   \
+                T_ *restrict d = d_pre + (s + b) * G;                                                              \
+                for (int k = 0; k < H; k++) {                                                                      \
+                    T_ i = g[k], f = g[H + k], gg = g[2 * H + k], o = g[3 * H + k];                                \
+                    T_ dh = gr[k] + ch[k];                                                                         \
+                    T_ dc = dh * o * ((T_)1 - tc[k] * tc[k]) + cc[k];                                              \
+                    d[k] = dc * gg * i * ((T_)1 - i);                                                              \
+                    d[H + k] = dc * cp[k] * f * ((T_)1 - f);                                                       \
+                    d[2 * H + k] = dc * i * ((T_)1 - gg * gg);                                                     \
+                    d[3 * H + k] = dh * tc[k] * o * ((T_)1 - o);                                                   \
+                    cc[k] = dc * f;                                                                                \
+                    ch[k] = 0;                                                                                     \
+                }                                                                                                  \
+                for (int j = 0; j < G; j++) {                                                                      \
+                    T_ dj = d[j];                                                                                  \
+                    const T_ *restrict w = whh + (size_t)j * H;                                                    \
+                    for (int k = 0; k < H; k++) ch[k] += dj * w[k];                                                \
+                }                                                                                                  \
+            }                                                                                                      \
+            reset_##SUFFIX(B, H, keep + s, carry_h);                                                               \
+            reset_##SUFFIX(B, H, keep + s, carry_c);                                                               \
+        }                                                                                                          \
+    }
+
+DEFINE_KERNELS(float, f32, exp_f32)
+DEFINE_KERNELS(double, f64, exp_f64)
