@@ -59,6 +59,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"--rev: {args.rev!r} is not a commit of {ROOT}", file=sys.stderr)
         return 2
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    changed = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                             capture_output=True, text=True).stdout.strip()
+    if changed:  # "this" is the working tree: say so, with the files that differ from HEAD
+        head += " with uncommitted changes to " + ", ".join(line[3:] for line in changed.splitlines())
     rates: dict[str, dict[str, list[float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         other = Path(tmp) / "tree"

@@ -28,15 +28,16 @@ def _sequence_and_grads(pf, inputs):
     obs, act, starts, noise = inputs
     pf.zero_grad()
     obs = obs.clone().requires_grad_()
-    _, features, ess, _ = pf.sequence(pf.initial_belief(obs.shape[1]), obs, act, starts, noise)
-    (features.square().sum() + ess.sum()).backward()
+    _, features, ess, aux = pf.sequence(pf.initial_belief(obs.shape[1]), obs, act, starts, noise, aux=True)
+    (features.square().sum() + ess.sum() + aux["fobs_prior"].sum()).backward()
     return features.detach(), obs.grad, {n: p.grad.clone() for n, p in pf.named_parameters() if p.grad is not None}
 
 
 @needs_compiler
-@pytest.mark.parametrize("fobs", ["linear", "bilinear"])
-def test_compiled_sequence_equals_eager_with_gradients(fobs):
-    eager, comp = _filters(fobs=fobs)
+@pytest.mark.parametrize(("fobs", "compile_steps"), [("linear", 4), ("bilinear", 4), ("linear", 1)])
+def test_compiled_sequence_equals_eager_with_gradients(fobs, compile_steps):
+    """6 steps: with compile_steps 4, a chunk of 4 (a reset inside it) and a last chunk of 2; 1: a graph per step."""
+    eager, comp = _filters(fobs=fobs, compile_steps=compile_steps)
     g = torch.Generator().manual_seed(1)
     t, b = 6, 3
     starts = torch.zeros(t, b, dtype=torch.bool)
@@ -50,6 +51,7 @@ def test_compiled_sequence_equals_eager_with_gradients(fobs):
     for name in want[2]:
         torch.testing.assert_close(got[2][name], want[2][name], rtol=1e-4, atol=1e-5, msg=name)
     assert comp._compiled_update(torch.device("cpu")) is not None and eager._compiled_update(torch.device("cpu")) is None
+    assert (comp._compiled_chunk(torch.device("cpu")) is not None) == (compile_steps > 1)
 
 
 @needs_compiler

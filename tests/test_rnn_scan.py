@@ -82,7 +82,7 @@ def test_c_loops_match_the_numpy_loops_in_float32(kind):
             lstm_scan(cell, x, h0, c0, keep, native=loops_in_c)
         weights = [torch.linspace(-1, 1, o.numel()).view_as(o) for o in out]
         inputs = [x, h0, *([c0] if kind == "lstm" else []), *cell.parameters()]
-        grads = torch.autograd.grad(sum((o * w).sum() for o, w in zip(out, weights)), inputs)
+        grads = torch.autograd.grad(sum((o * w).sum() for o, w in zip(out, weights, strict=True)), inputs)
         results.append([o.detach() for o in out] + list(grads))
     for a, b in zip(*results, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)

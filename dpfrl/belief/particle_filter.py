@@ -125,9 +125,12 @@ class BeliefConfig:
     """Run each belief step compiled by ``torch.compile`` (dpfrl.perf.compiled): 'off' (eager), 'on' (a missing
     compiler is an error) or 'auto' (compiled where a compiler is found). The same function, rounded differently;
     the first steps of each shape pay the compile time. Beyond the paper."""
+    compile_steps: int = 4
+    """With ``compile``: belief steps per compiled graph in an update's re-run of a stored sequence (their
+    operators fuse across steps; a longer chunk costs more compile time). 1: one graph per step, as in acting."""
 
     def __post_init__(self) -> None:
-        for name in ("hidden_size", "num_particles", "num_mgf_features"):
+        for name in ("hidden_size", "num_particles", "num_mgf_features", "compile_steps"):
             check_int(f"model.belief.{name}", getattr(self, name), 1, error=ValueError)
         check_int("model.belief.fobs_hidden", self.fobs_hidden, 0, expected="an integer >= 0 (0: the paper's linear f_obs)",
                   error=ValueError)
@@ -281,6 +284,26 @@ class ParticleFilter(nn.Module):
             self.__dict__["_compiled"] = None if missing is not None else compile_function(self._update)
         return self.__dict__["_compiled"]
 
+    def _compiled_chunk(self, device: torch.device):
+        """:meth:`_chunk` compiled, when ``config.compile`` asks for it, a compiler is found and
+        ``config.compile_steps > 1`` (built at the first call)."""
+        if self.config.compile_steps == 1 or self._compiled_update(device) is None:
+            return None
+        if "_compiled_chunk_fn" not in self.__dict__:
+            self.__dict__["_compiled_chunk_fn"] = compile_function(self._chunk)
+        return self.__dict__["_compiled_chunk_fn"]
+
+    def _chunk(self, belief: ParticleBelief, xs, obs_steps, noises, obs, projected, starts, summarize: bool):
+        """Consecutive steps of :meth:`sequence` (each after its episode resets, a no-op where none starts):
+        the last belief and, per step, ``(particles, log_weights, features or None, aux)``."""
+        outs = []
+        for t in range(len(xs)):
+            belief = reset_belief(belief, starts[t])
+            belief, feat, _, aux = self._update(belief, xs[t], obs_steps[t], noises[t], obs[t], projected[t], False,
+                                                summarize)
+            outs.append((belief.particles, belief.log_weights, feat, aux))
+        return belief, outs
+
     def _fobs_input(self, x: torch.Tensor, obs_code: torch.Tensor) -> torch.Tensor:
         return x if self.config.fobs_input == "obs_action" else obs_code
 
@@ -335,17 +358,29 @@ class ParticleFilter(nn.Module):
         update = self._compiled_update(x.device) or self._update
         per_step = self.summary.batch_statistics
         particles: list[torch.Tensor] = []
-        for t in range(steps):
+        chunk, size = self._compiled_chunk(x.device), self.config.compile_steps
+        outs: list[tuple] = []  # per step: (particles, log_weights, features or None, aux)
+        if chunk is not None:  # compile_steps steps per compiled call; a shorter last chunk is its own graph
+            obs_list = obs.unbind(0) if obs is not None else (None,) * steps
+            noises, starts = [noise.at(t) for t in range(steps)], episode_starts.unbind(0)
+            for c in range(0, steps, size):
+                part = slice(c, c + size)
+                belief, chunk_outs = chunk(belief, xs[part], obs_steps[part], noises[part], obs_list[part],
+                                           projected_steps[part], starts[part], per_step)
+                outs.extend(chunk_outs)
+        for t in range(steps if chunk is None else 0):
             if resets[t]:
                 belief = reset_belief(belief, episode_starts[t])
             obs_t = obs[t] if obs is not None else None
             belief, feat, _, step_aux = update(belief, xs[t], obs_steps[t], noise.at(t), obs_t, projected_steps[t],
                                                False, per_step)
+            outs.append((belief.particles, belief.log_weights, feat, step_aux))
+        for step_particles, step_log_weights, feat, step_aux in outs:
             if per_step:
                 features.append(feat)
             else:
-                particles.append(belief.particles)
-            log_weights.append(belief.log_weights)
+                particles.append(step_particles)
+            log_weights.append(step_log_weights)
             steps_aux.append(step_aux)
         stacked = {k: torch.stack([a[k] for a in steps_aux]) for k in steps_aux[0]} if aux else None
         all_log_weights = torch.stack(log_weights)
