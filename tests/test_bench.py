@@ -1,6 +1,7 @@
 """`dpfrl bench` reports the three throughput figures and their ratios."""
 
 from dpfrl.experiments.bench import run_bench
+from dpfrl.networks.rnn_scan import native_scan_available
 
 
 def test_bench_reports_all_figures():
@@ -11,6 +12,7 @@ def test_bench_reports_all_figures():
             assert r[key] > 0
         assert abs(r["end_to_end_over_env_only"] - r["end_to_end_sps"] / r["env_only_sps"]) < 1e-9
         assert r["end_to_end_cpu_sps"] > 0 and len(r["end_to_end_cpu_per_round"]) == 1
+    assert result["machine"]["rnn_scan_loops"] == ("c" if native_scan_available() else "numpy")
 
 
 def test_bench_rounds_take_turns_and_add_up():

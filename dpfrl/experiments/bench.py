@@ -26,6 +26,7 @@ import torch
 
 from dpfrl.checks import check_int, check_number
 from dpfrl.experiments.presets import resolve
+from dpfrl.networks.rnn_scan import native_scan_available
 from dpfrl.perf.precision import native_bf16
 from dpfrl.training.collection import Collector
 from dpfrl.training.config import apply_overrides, merge_overrides
@@ -272,6 +273,7 @@ def run_bench(preset: str, models: list[str], seconds: float, overrides: Mapping
         "rounds": rounds,
         "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                     "torch": torch.__version__, "python": platform.python_version(),
-                    "native_bf16": native_bf16(torch.device("cpu"))},
+                    "native_bf16": native_bf16(torch.device("cpu")),
+                    "rnn_scan_loops": "c" if native_scan_available() else "numpy"},
         "results": results,
     }
