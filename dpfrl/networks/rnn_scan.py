@@ -88,6 +88,19 @@ class _State:
         self.t, self.a = t, a
 
 
+def _input_and_weight_grads(ctx, x, prev, w_ih, d_in, d_rec):
+    """The gradients of ``x``, ``W_ih``, ``W_hh``, ``b_ih`` and ``b_hh``, each one matmul or sum over all steps, from
+    the gradients of the input projections ``d_in [T, B, G]`` and of the recurrent ones ``d_rec`` (None: the same,
+    as in an LSTM, whose two projections are summed before the gates); ``prev [T, B, H]``: the step-start states."""
+    t_len, b, hid = prev.shape
+    flat_in = d_in.view(t_len * b, -1)
+    flat_rec = flat_in if d_rec is None else d_rec.view(t_len * b, -1)
+    d_x = (flat_in @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
+    d_b_in = flat_in.sum(0)
+    d_b_rec = d_b_in if d_rec is None else flat_rec.sum(0)
+    return d_x, flat_in.t() @ x.reshape(t_len * b, -1), flat_rec.t() @ prev.reshape(t_len * b, hid), d_b_in, d_b_rec
+
+
 class _GRUScan(torch.autograd.Function):
     """``nn.GRUCell`` over ``[T, B]`` steps with resets; keeps the gates, recurrent projections and step-start states."""
 
@@ -139,11 +152,8 @@ class _GRUScan(torch.autograd.Function):
             if ctx.resets[t]:
                 np.multiply(carry_a, keep_a[t], out=carry_a)
         d_gi = torch.cat([d_gh[..., :2 * hid], dh_all * d_an], dim=-1)
-        flat_gi, flat_gh = d_gi.view(t_len * b, -1), d_gh.view(t_len * b, -1)
-        d_x = (flat_gi @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
-        d_w_ih = flat_gi.t() @ x.reshape(t_len * b, -1)
-        d_w_hh = flat_gh.t() @ prev.reshape(t_len * b, hid)
-        return d_x, carry, None, d_w_ih, d_w_hh, flat_gi.sum(0), flat_gh.sum(0)
+        d_x, d_w_ih, d_w_hh, d_b_ih, d_b_hh = _input_and_weight_grads(ctx, x, prev, w_ih, d_gi, d_gh)
+        return d_x, carry, None, d_w_ih, d_w_hh, d_b_ih, d_b_hh
 
 
 class _LSTMScan(torch.autograd.Function):
@@ -203,11 +213,7 @@ class _LSTMScan(torch.autograd.Function):
             if ctx.resets[t]:
                 np.multiply(carry_h_a, keep_a[t], out=carry_h_a)
                 np.multiply(carry_c, keep_a[t], out=carry_c)
-        flat = d_pre.view(t_len * b, -1)
-        d_x = (flat @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
-        d_w_ih = flat.t() @ x.reshape(t_len * b, -1)
-        d_w_hh = flat.t() @ prev_h.reshape(t_len * b, hid)
-        d_b = flat.sum(0)
+        d_x, d_w_ih, d_w_hh, d_b, _ = _input_and_weight_grads(ctx, x, prev_h, w_ih, d_pre, None)
         return d_x, carry_h, torch.from_numpy(carry_c), None, d_w_ih, d_w_hh, d_b, d_b
 
 
@@ -234,11 +240,8 @@ class _GRUNative(torch.autograd.Function):
         d_gi, d_gh, carry = x.new_empty(t_len, b, 3 * hid), x.new_empty(t_len, b, 3 * hid), x.new_zeros(b, hid)
         _kernel("gru_backward", x)(t_len, b, hid, *map(as_pointer, (grad_out.contiguous(), prev, rz, n, gh_n,
                                                                      w_hh, keep, d_gi, d_gh, carry)))
-        flat_gi, flat_gh = d_gi.view(t_len * b, -1), d_gh.view(t_len * b, -1)
-        d_x = (flat_gi @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
-        d_w_ih = flat_gi.t() @ x.reshape(t_len * b, -1)
-        d_w_hh = flat_gh.t() @ prev.view(t_len * b, hid)
-        return d_x, carry, None, d_w_ih, d_w_hh, flat_gi.sum(0), flat_gh.sum(0)
+        d_x, d_w_ih, d_w_hh, d_b_ih, d_b_hh = _input_and_weight_grads(ctx, x, prev, w_ih, d_gi, d_gh)
+        return d_x, carry, None, d_w_ih, d_w_hh, d_b_ih, d_b_hh
 
 
 class _LSTMNative(torch.autograd.Function):
@@ -264,11 +267,7 @@ class _LSTMNative(torch.autograd.Function):
         d_pre, carry_h, carry_c = x.new_empty(t_len, b, 4 * hid), x.new_zeros(b, hid), grad_c_last.contiguous().clone()
         _kernel("lstm_backward", x)(t_len, b, hid, *map(as_pointer, (grad_out.contiguous(), prev_c, gates, tanh_c,
                                                                       w_hh, keep, d_pre, carry_h, carry_c)))
-        flat = d_pre.view(t_len * b, -1)
-        d_x = (flat @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
-        d_w_ih = flat.t() @ x.reshape(t_len * b, -1)
-        d_w_hh = flat.t() @ prev_h.view(t_len * b, hid)
-        d_b = flat.sum(0)
+        d_x, d_w_ih, d_w_hh, d_b, _ = _input_and_weight_grads(ctx, x, prev_h, w_ih, d_pre, None)
         return d_x, carry_h, carry_c, None, d_w_ih, d_w_hh, d_b, d_b
 
 
