@@ -119,3 +119,9 @@ def test_the_build_is_cached_by_source_and_machine(tmp_path, monkeypatch):
     assert native._build(native._compiler()) == first and len(list(tmp_path.iterdir())) == 1
     monkeypatch.setattr(native, "_cpu_signature", lambda: "another CPU")
     assert native._build(native._compiler()) != first
+
+
+def test_a_failed_build_leaves_nothing_behind(tmp_path, monkeypatch):
+    monkeypatch.setenv("DPFRL_CACHE_DIR", str(tmp_path))
+    assert native._build("false") is None  # a "compiler" that fails
+    assert list(tmp_path.iterdir()) == []
