@@ -91,6 +91,11 @@ def test_unknown_compile_value_lists_the_choices():
         BeliefConfig(compile="yes")
 
 
+def test_compile_steps_must_be_a_positive_integer():
+    with pytest.raises(ValueError, match=r"^model\.belief\.compile_steps: expected an integer >= 1, got 0$"):
+        BeliefConfig(compile_steps=0)
+
+
 def test_paper_presets_keep_the_eager_step_and_the_generic_presets_compile_where_they_can():
     from dpfrl.experiments.presets import get_preset
 
