@@ -348,7 +348,6 @@ class ParticleFilter(nn.Module):
         features: list[torch.Tensor] = []
         log_weights: list[torch.Tensor] = []
         steps_aux: list[dict[str, torch.Tensor]] = []
-        resets = episode_starts.any(dim=1).tolist()  # one sync: the steps at which some env starts an episode
         # unbind, not x[t]: the backward of T unbound views is one stack, of T selects T full-size zero tensors
         steps = x.shape[0]
         xs, obs_steps = x.unbind(0), obs_codes.unbind(0)
@@ -368,13 +367,15 @@ class ParticleFilter(nn.Module):
                 belief, chunk_outs = chunk(belief, xs[part], obs_steps[part], noises[part], obs_list[part],
                                            projected_steps[part], starts[part], per_step)
                 outs.extend(chunk_outs)
-        for t in range(steps if chunk is None else 0):
-            if resets[t]:
-                belief = reset_belief(belief, episode_starts[t])
-            obs_t = obs[t] if obs is not None else None
-            belief, feat, _, step_aux = update(belief, xs[t], obs_steps[t], noise.at(t), obs_t, projected_steps[t],
-                                               False, per_step)
-            outs.append((belief.particles, belief.log_weights, feat, step_aux))
+        else:
+            resets = episode_starts.any(dim=1).tolist()  # one sync: the steps at which some env starts an episode
+            for t in range(steps):
+                if resets[t]:
+                    belief = reset_belief(belief, episode_starts[t])
+                obs_t = obs[t] if obs is not None else None
+                belief, feat, _, step_aux = update(belief, xs[t], obs_steps[t], noise.at(t), obs_t,
+                                                   projected_steps[t], False, per_step)
+                outs.append((belief.particles, belief.log_weights, feat, step_aux))
         for step_particles, step_log_weights, feat, step_aux in outs:
             if per_step:
                 features.append(feat)
