@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from dpfrl.belief.compatibility import COMPATIBILITIES, FOBS_FORMS, FOBS_MODELS, make_compatibility
+from dpfrl.belief.filter_scan import filter_scan, scan_applies
 from dpfrl.belief.noise import StepNoise
 from dpfrl.belief.options import unused_in
 from dpfrl.belief.particles import (
@@ -128,6 +129,11 @@ class BeliefConfig:
     compile_steps: int = 4
     """With ``compile``: belief steps per compiled graph in an update's re-run of a stored sequence (their
     operators fuse across steps; a longer chunk costs more compile time). 1: one graph per step, as in acting."""
+    native: str = "auto"
+    """An update's re-run of a stored sequence: 'auto' runs all its steps in one call of the C loops
+    (dpfrl.belief.filter_scan) where they cover the configuration (PF-GRU, the linear f_obs, CPU float tensors
+    outside autocast, no contrastive loss, a C compiler at hand), ahead of ``compile``; 'off' keeps the step of
+    ``compile``. The same function, rounded differently. Beyond the paper."""
 
     def __post_init__(self) -> None:
         for name in ("hidden_size", "num_particles", "num_mgf_features", "compile_steps"):
@@ -158,7 +164,7 @@ class BeliefConfig:
         check_alpha(self.alpha)
         choices = {"cell": CELLS, "activation": ("tanh", "relu"), "fobs_input": ("obs", "obs_action"),
                    "summary": SUMMARIES, "mgf_activation": ("exp", "relu"), "mgf_output": ("log", "value"),
-                   "compatibility": COMPATIBILITIES, "compile": BELIEF_COMPILE}
+                   "compatibility": COMPATIBILITIES, "compile": BELIEF_COMPILE, "native": ("auto", "off")}
         for name, allowed in choices.items():
             check_choice(f"model.belief.{name}", getattr(self, name), allowed, error=ValueError)
         if self.compile == "on" and compiler_missing("cpu") and compiler_missing("cuda"):
@@ -338,24 +344,27 @@ class ParticleFilter(nn.Module):
         :func:`~dpfrl.belief.particles.reset_belief`, with the work an update does not need left out: the
         transition's input projection of all steps is one matmul, the inputs are checked once, no diagnostics
         are computed, and the summary (which the recursion does not read) runs once over all steps, unless it
-        normalises by batch statistics (``mgf_batchnorm`` in training), which are per step."""
+        normalises by batch statistics (``mgf_batchnorm`` in training), which are per step. Where ``config.native``
+        and :func:`~dpfrl.belief.filter_scan.scan_applies` allow, the steps run as one scan in C."""
         self._check_inputs(belief, obs_codes[0], action_codes[0])
         if self.config.check_finite:
             for name, value in (("obs_code", obs_codes), ("action_code", action_codes)):
                 if not bool(torch.isfinite(value).all()):
                     raise NonFiniteValueError(f"{name}: expected finite values, got NaN or inf")
         x = torch.cat([obs_codes, action_codes], dim=-1)
+        trans_ahead, fobs_ahead = self.transition.project(x), self.compatibility.project(self._fobs_input(x, obs_codes))
+        per_step = self.summary.batch_statistics
+        if self.config.native == "auto" and not (aux or per_step) and scan_applies(self.transition, self.compatibility, x):
+            return self._scan(belief, trans_ahead, fobs_ahead, episode_starts, noise)
         features: list[torch.Tensor] = []
         log_weights: list[torch.Tensor] = []
         steps_aux: list[dict[str, torch.Tensor]] = []
         # unbind, not x[t]: the backward of T unbound views is one stack, of T selects T full-size zero tensors
         steps = x.shape[0]
         xs, obs_steps = x.unbind(0), obs_codes.unbind(0)
-        trans_ahead, fobs_ahead = self.transition.project(x), self.compatibility.project(self._fobs_input(x, obs_codes))
         projected_steps = list(zip(*(p.unbind(0) if p is not None else (None,) * steps
                                      for p in (trans_ahead, fobs_ahead)), strict=True))
         update = self._compiled_update(x.device) or self._update
-        per_step = self.summary.batch_statistics
         particles: list[torch.Tensor] = []
         chunk, size = self._compiled_chunk(x.device), self.config.compile_steps
         outs: list[tuple] = []  # per step: (particles, log_weights, features or None, aux)
@@ -391,6 +400,17 @@ class ParticleFilter(nn.Module):
             hidden = self.transition.hidden(torch.stack(particles).flatten(0, 1))
             all_features = self.summary(hidden, all_log_weights.flatten(0, 1)).unflatten(0, all_log_weights.shape[:2])
         return belief, all_features, effective_sample_size(all_log_weights), stacked
+
+    def _scan(self, belief: ParticleBelief, trans_ahead, fobs_ahead, episode_starts: torch.Tensor, noise: StepNoise):
+        """:meth:`sequence` as one scan in C (dpfrl.belief.filter_scan), then one summary over all steps."""
+        keep = (~episode_starts.to(torch.bool)).to(trans_ahead.dtype)
+        all_particles, all_log_weights = filter_scan(
+            self.transition, self.compatibility, trans_ahead, fobs_ahead, noise, keep,  # type: ignore[arg-type]
+            belief.particles, belief.log_weights, self.config.resample, self.config.alpha)
+        hidden = self.transition.hidden(all_particles.flatten(0, 1))
+        all_features = self.summary(hidden, all_log_weights.flatten(0, 1)).unflatten(0, all_log_weights.shape[:2])
+        last = ParticleBelief(all_particles[-1], all_log_weights[-1])
+        return last, all_features, effective_sample_size(all_log_weights), None
 
     def unroll(
         self,

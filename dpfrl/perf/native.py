@@ -1,9 +1,11 @@
-"""The project's C loops (``rnn_kernels.c``), compiled on first use with the system's C compiler and called through ctypes.
+"""The project's C loops, compiled on first use with the system's C compiler and called through ctypes.
 
-:func:`rnn_kernels` returns the loaded library, or None where it cannot be had: no C compiler (``$CC``, else
+Two libraries: :func:`rnn_kernels` (``rnn_kernels.c``, the GRU and LSTM scans) and :func:`pf_kernels`
+(``pf_kernels.c``, the particle filter's steps); both include ``kernels_common.h``. Each returns the loaded library,
+or None where it cannot be had: no C compiler (``$CC``, else
 ``cc``, ``gcc`` or ``clang`` on the ``PATH``), a failed build, or ``DPFRL_NATIVE=0`` in the environment. Callers
 keep a pure-Python path for None, so the package needs no compiler; with one, the first call builds the library
-once (under a second) into ``$DPFRL_CACHE_DIR`` (default ``~/.cache/dpfrl``), named by a hash of the source, the
+once (under a second) into ``$DPFRL_CACHE_DIR`` (default ``~/.cache/dpfrl``), named by a hash of the sources, the
 flags, the compiler and the CPU, so a changed source or another machine gets its own build.
 
 The build uses ``-O3 -march=native -fno-trapping-math`` (vectorised loops for this CPU; no floating-point
@@ -24,9 +26,11 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["as_pointer", "rnn_kernels"]
+__all__ = ["as_pointer", "pf_kernels", "rnn_kernels"]
 
-SOURCE = Path(__file__).with_name("rnn_kernels.c")
+HERE = Path(__file__).parent
+SOURCE = HERE / "rnn_kernels.c"
+HEADER = HERE / "kernels_common.h"
 FLAGS = ("-O3", "-march=native", "-fno-trapping-math", "-shared", "-fPIC")
 
 
@@ -51,18 +55,18 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("DPFRL_CACHE_DIR") or Path.home() / ".cache" / "dpfrl")
 
 
-def _build(compiler: str) -> Path | None:
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), compiler.encode(),
+def _build(compiler: str, source: Path = SOURCE) -> Path | None:
+    """The shared library built from ``source`` (with :data:`HEADER`) in the cache, or None if the build fails."""
+    key = hashlib.sha256(b"\0".join([source.read_bytes(), HEADER.read_bytes(), " ".join(FLAGS).encode(), compiler.encode(),
                                      _cpu_signature().encode(), platform.machine().encode()])).hexdigest()[:16]
-    target = _cache_dir() / f"rnn_kernels-{key}.so"
+    target = _cache_dir() / f"{source.stem}-{key}.so"
     if target.exists():
         return target
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
             built = Path(tmp) / target.name
-            subprocess.run([compiler, *FLAGS, str(SOURCE), "-o", str(built), "-lm"], check=True,
+            subprocess.run([compiler, *FLAGS, str(source), "-o", str(built), "-lm"], check=True,
                            capture_output=True, timeout=120)
             os.replace(built, target)  # atomic: a concurrent build finds a whole file or none
     except (OSError, subprocess.SubprocessError):
@@ -70,19 +74,29 @@ def _build(compiler: str) -> Path | None:
     return target
 
 
-@functools.cache
-def rnn_kernels() -> ctypes.CDLL | None:
-    """The compiled ``rnn_kernels.c``, or None (module docstring)."""
+def _load(source: Path) -> ctypes.CDLL | None:
     if os.environ.get("DPFRL_NATIVE", "1") == "0":
         return None
     compiler = _compiler()
-    path = _build(compiler) if compiler else None
+    path = _build(compiler, source) if compiler else None
     if path is None:
         return None
     try:
         return ctypes.CDLL(str(path))
     except OSError:
         return None
+
+
+@functools.cache
+def rnn_kernels() -> ctypes.CDLL | None:
+    """The compiled ``rnn_kernels.c``, or None (module docstring)."""
+    return _load(SOURCE)
+
+
+@functools.cache
+def pf_kernels() -> ctypes.CDLL | None:
+    """The compiled ``pf_kernels.c``, or None (module docstring)."""
+    return _load(HERE / "pf_kernels.c")
 
 
 def as_pointer(t: torch.Tensor) -> ctypes.c_void_p:
