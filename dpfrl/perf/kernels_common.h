@@ -63,6 +63,82 @@ static inline float log_f32(float x) {
 
 static inline double log_f64(double x) { return log(x); }
 
+/* A tile of a matmul's product: rows b0..b0+3 and columns j..j+15 of out[rows, G] = init + a[rows, K] @ w[K, G];
+ * a0 and o0 point at row b0 of a and out; init is bias (zeros if NULL) when `fresh`, else out itself. The sums run
+ * over k in order. float32 keeps its 4 x 16 sums in eight named 8-wide vector registers (GCC and clang vector
+ * extensions; an array of sums is spilled to the stack by GCC); float64 is a plain loop. */
+#if defined(__GNUC__)
+typedef float f32x8 __attribute__((vector_size(32)));
+
+static inline f32x8 load8(const float *p) {
+    f32x8 v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+static inline void init8(f32x8 *acc, const float *restrict bias, int fresh, const float *restrict row, int j) {
+    if (fresh) {
+        if (bias) {
+            acc[0] = load8(bias + j);
+            acc[1] = load8(bias + j + 8);
+        } else {
+            acc[0] = acc[1] = (f32x8){0};
+        }
+    } else {
+        acc[0] = load8(row + j);
+        acc[1] = load8(row + j + 8);
+    }
+}
+
+static inline void tile_f32(int k_len, int g_len, int j, const float *restrict a0, const float *restrict w,
+                            const float *restrict bias, int fresh, float *restrict o0) {
+    f32x8 s[8];
+    for (int r = 0; r < 4; r++) init8(s + 2 * r, bias, fresh, o0 + (size_t)r * g_len, j);
+    f32x8 s0 = s[0], s1 = s[1], s2 = s[2], s3 = s[3], s4 = s[4], s5 = s[5], s6 = s[6], s7 = s[7];
+    const float *a1 = a0 + k_len, *a2 = a1 + k_len, *a3 = a2 + k_len;
+    for (int k = 0; k < k_len; k++) {
+        const float *wk = w + (size_t)k * g_len + j;
+        f32x8 w0 = load8(wk), w1 = load8(wk + 8);
+        s0 += a0[k] * w0;
+        s1 += a0[k] * w1;
+        s2 += a1[k] * w0;
+        s3 += a1[k] * w1;
+        s4 += a2[k] * w0;
+        s5 += a2[k] * w1;
+        s6 += a3[k] * w0;
+        s7 += a3[k] * w1;
+    }
+    f32x8 out[8] = {s0, s1, s2, s3, s4, s5, s6, s7};
+    for (int r = 0; r < 4; r++) memcpy(o0 + (size_t)r * g_len + j, out + 2 * r, 2 * sizeof(f32x8));
+}
+#endif
+
+#define DEFINE_TILE(T_, SUFFIX)                                                                                    \
+    static inline void tile_##SUFFIX(int k_len, int g_len, int j, const T_ *restrict a0, const T_ *restrict w,    \
+                                     const T_ *restrict bias, int fresh, T_ *restrict o0) {                        \
+        T_ acc[4][16];                                                                                             \
+        for (int r = 0; r < 4; r++)                                                                                \
+            for (int q = 0; q < 16; q++)                                                                           \
+                acc[r][q] = fresh ? (bias ? bias[j + q] : (T_)0) : o0[(size_t)r * g_len + j + q];                  \
+        for (int k = 0; k < k_len; k++) {                                                                          \
+            const T_ *restrict wk = w + (size_t)k * g_len + j;                                                     \
+            T_ x0 = a0[k], x1 = a0[k_len + k], x2 = a0[2 * (size_t)k_len + k], x3 = a0[3 * (size_t)k_len + k];     \
+            for (int q = 0; q < 16; q++) {                                                                         \
+                acc[0][q] += x0 * wk[q];                                                                           \
+                acc[1][q] += x1 * wk[q];                                                                           \
+                acc[2][q] += x2 * wk[q];                                                                           \
+                acc[3][q] += x3 * wk[q];                                                                           \
+            }                                                                                                      \
+        }                                                                                                          \
+        for (int r = 0; r < 4; r++)                                                                                \
+            for (int q = 0; q < 16; q++) o0[(size_t)r * g_len + j + q] = acc[r][q];                                \
+    }
+
+DEFINE_TILE(double, f64)
+#if !defined(__GNUC__)
+DEFINE_TILE(float, f32)
+#endif
+
 #define DEFINE_COMMON(T_, SUFFIX, EXP)                                                                             \
     static inline T_ sigmoid_##SUFFIX(T_ x) { return (T_)1 / ((T_)1 + EXP(-x)); }                                   \
     static inline T_ tanh_##SUFFIX(T_ x) { return (T_)2 / ((T_)1 + EXP((T_)-2 * x)) - (T_)1; }                     \
@@ -77,48 +153,30 @@ static inline double log_f64(double x) { return log(x); }
         }                                                                                                          \
     }                                                                                                              \
                                                                                                                    \
-    /* out[rows, G] = init + a[rows, K] @ w[K, G], init = bias (zeros if NULL) when `fresh`, else out itself.  \
-     * Tiles of 4 rows x 16 columns keep their sums in registers over the whole K loop, so each w element     \
-     * loaded serves 4 rows; the sums run over k in order, as a plain loop's would. */                           \
+    /* out[rows, G] = init + a[rows, K] @ w[K, G], init = bias (zeros if NULL) when `fresh`, else out itself.      \
+     * Tiles of 4 rows x 16 columns keep their sums in registers over the whole K loop, so each w element          \
+     * loaded serves 4 rows; one 16-column strip of w serves every row block before the next (it stays in the      \
+     * L1 cache). The sums run over k in order, as a plain loop's would. */                                        \
     static void matmul_##SUFFIX(int rows, int k_len, int g_len, const T_ *restrict a, const T_ *restrict w,        \
                                 const T_ *restrict bias, int fresh, T_ *restrict out) {                            \
-        int b = 0;                                                                                                 \
-        for (; b + 4 <= rows; b += 4) {                                                                            \
-            const T_ *restrict a0 = a + (size_t)b * k_len;                                                         \
-            int j = 0;                                                                                             \
-            for (; j + 16 <= g_len; j += 16) {                                                                     \
-                T_ acc[4][16];                                                                                     \
-                for (int r = 0; r < 4; r++)                                                                        \
-                    for (int q = 0; q < 16; q++)                                                                   \
-                        acc[r][q] = fresh ? (bias ? bias[j + q] : (T_)0) : out[(size_t)(b + r) * g_len + j + q];   \
-                for (int k = 0; k < k_len; k++) {                                                                  \
-                    const T_ *restrict wk = w + (size_t)k * g_len + j;                                             \
-                    T_ x0 = a0[k], x1 = a0[k_len + k], x2 = a0[2 * (size_t)k_len + k], x3 = a0[3 * (size_t)k_len + k]; \
-                    for (int q = 0; q < 16; q++) {                                                                 \
-                        acc[0][q] += x0 * wk[q];                                                                   \
-                        acc[1][q] += x1 * wk[q];                                                                   \
-                        acc[2][q] += x2 * wk[q];                                                                   \
-                        acc[3][q] += x3 * wk[q];                                                                   \
-                    }                                                                                              \
-                }                                                                                                  \
-                for (int r = 0; r < 4; r++)                                                                        \
-                    for (int q = 0; q < 16; q++) out[(size_t)(b + r) * g_len + j + q] = acc[r][q];                 \
-            }                                                                                                      \
-            for (int r = 0; r < 4; r++) tail_##SUFFIX(k_len, g_len, j, a0 + (size_t)r * k_len, w, bias, fresh,   \
-                                                     out + (size_t)(b + r) * g_len);                               \
-        }                                                                                                          \
-        for (; b < rows; b++) {                                                                                    \
+        int blocked = rows - rows % 4, j = 0;                                                                      \
+        for (; j + 16 <= g_len; j += 16)                                                                           \
+            for (int b = 0; b < blocked; b += 4)                                                                   \
+                tile_##SUFFIX(k_len, g_len, j, a + (size_t)b * k_len, w, bias, fresh, out + (size_t)b * g_len);    \
+        for (int b = 0; b < blocked; b++)                                                                          \
+            tail_##SUFFIX(k_len, g_len, j, a + (size_t)b * k_len, w, bias, fresh, out + (size_t)b * g_len);        \
+        for (int b = blocked; b < rows; b++) {                                                                     \
             const T_ *restrict ab = a + (size_t)b * k_len;                                                         \
             T_ *restrict ob = out + (size_t)b * g_len;                                                             \
-            int j = 0;                                                                                             \
-            for (; j + 16 <= g_len; j += 16) {                                                                     \
+            int c = 0;                                                                                             \
+            for (; c + 16 <= g_len; c += 16) {                                                                     \
                 T_ acc[16];                                                                                        \
-                for (int q = 0; q < 16; q++) acc[q] = fresh ? (bias ? bias[j + q] : (T_)0) : ob[j + q];            \
+                for (int q = 0; q < 16; q++) acc[q] = fresh ? (bias ? bias[c + q] : (T_)0) : ob[c + q];            \
                 for (int k = 0; k < k_len; k++)                                                                    \
-                    for (int q = 0; q < 16; q++) acc[q] += ab[k] * w[(size_t)k * g_len + j + q];                   \
-                for (int q = 0; q < 16; q++) ob[j + q] = acc[q];                                                   \
+                    for (int q = 0; q < 16; q++) acc[q] += ab[k] * w[(size_t)k * g_len + c + q];                   \
+                for (int q = 0; q < 16; q++) ob[c + q] = acc[q];                                                   \
             }                                                                                                      \
-            tail_##SUFFIX(k_len, g_len, j, ab, w, bias, fresh, ob);                                                \
+            tail_##SUFFIX(k_len, g_len, c, ab, w, bias, fresh, ob);                                                \
         }                                                                                                          \
     }
 
