@@ -93,8 +93,8 @@ def _generic() -> TrainConfig:
     CleanRL's ``ppo.py`` defaults; the measured tuning is in docs/notes/generic-preset-tuning.md):
 
     * PPO with Adam, 8 envs x 32 steps, one minibatch of 256 steps, 20 epochs, GAE lambda 0.8, entropy 0, lr 1e-3
-      decayed linearly to 0: the zoo's ppo_lstm CartPoleNoVel settings (its ``lin_0.001``). Clip 0.2 is constant
-      (the zoo decays it too); grad-norm clip 0.5 and value weight 0.5 are both libraries'.
+      and clip 0.2 both decayed linearly to 0: the zoo's ppo_lstm CartPoleNoVel settings (its ``lin_0.001`` and
+      ``lin_0.2``); grad-norm clip 0.5 and value weight 0.5 are both libraries'.
     * gamma 0.995, not the zoo's 0.98: a horizon long enough to see a cart drift off the track (the tuning notes).
     * Observations normalised by a running mean/std kept in the model, and training rewards by the running std
       of the discounted return: the two halves of the zoo's ``normalize: True`` (VecNormalize).
@@ -111,7 +111,7 @@ def _generic() -> TrainConfig:
                           belief=belief),
         algo=AlgoConfig(name="ppo", num_envs=8, num_steps=32, num_minibatches=1, num_epochs=20, lr=1e-3,
                         lr_schedule="linear", optimizer="adam", gamma=0.995, gae_lambda=0.8, entropy_coef=0.0,
-                        clip_range=0.2, max_grad_norm=0.5, normalize_reward=True),
+                        clip_range=0.2, clip_schedule="linear", max_grad_norm=0.5, normalize_reward=True),
         total_steps=100_000, log_interval=4_096, checkpoint_interval=100_000, eval_episodes=20,
     )
 
@@ -120,15 +120,16 @@ def _generic_continuous() -> TrainConfig:
     """Small vector-observation POMDPs with Box actions (chosen for them automatically; docs/own-env.md).
 
     The ``generic`` preset's models and normalisation with rl-baselines3-zoo's ``ppo_lstm`` PendulumNoVel-v1
-    settings: 4 envs x 1,024-step rollouts, 10 epochs, constant lr 1e-3, gamma 0.9, GAE lambda 0.95, clip 0.2,
-    entropy 0, and generalised state-dependent exploration redrawn every 4 steps (``model.gsde``). Each
+    settings: 4 envs x 1,024-step rollouts, 10 epochs, constant lr 1e-3, gamma 0.9, GAE lambda 0.95, constant clip
+    0.2, entropy 0, and generalised state-dependent exploration redrawn every 4 steps (``model.gsde``). Each
     rollout is cut into 128-step sequences (``algo.sequence_length``) drawn one per minibatch, 32 per epoch: the
     128-step minibatches of sb3-contrib's RecurrentPPO. 100k agent steps (the zoo's ``n_timesteps``).
     """
     config = _generic()
     model = dataclasses.replace(config.model, gsde=True, gsde_sample_freq=4)
     algo = dataclasses.replace(config.algo, num_envs=4, num_steps=1024, sequence_length=128, num_minibatches=32,
-                               num_epochs=10, lr=1e-3, lr_schedule="constant", gamma=0.9, gae_lambda=0.95)
+                               num_epochs=10, lr=1e-3, lr_schedule="constant", clip_schedule="constant", gamma=0.9,
+                               gae_lambda=0.95)
     return dataclasses.replace(config, env=EnvConfig("gym:PendulumNoVel-v1"), model=model, algo=algo,
                                log_interval=4_096)
 
