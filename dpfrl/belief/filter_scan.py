@@ -22,6 +22,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from dpfrl.belief.compatibility import CompatibilityFunction
+from dpfrl.belief.noise import StepNoise
 from dpfrl.belief.transition import PFGRUCell
 from dpfrl.perf.native import as_pointer, pf_kernels
 
@@ -37,7 +38,7 @@ def scan_applies(transition, compatibility, x: torch.Tensor) -> bool:
 
 
 def filter_scan(transition: PFGRUCell, compatibility: CompatibilityFunction, trans_x: torch.Tensor,
-                fobs_x: torch.Tensor, noise, keep: torch.Tensor, particles: torch.Tensor, log_weights: torch.Tensor,
+                fobs_x: torch.Tensor, noise: StepNoise, keep: torch.Tensor, particles: torch.Tensor, log_weights: torch.Tensor,
                 resample: bool, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
     """The beliefs after each of T steps, ``(particles [T, B, K, H], log_weights [T, B, K])``, from the transition's
     and f_obs's input projections of all steps (``trans_x [T, B, 4H]``, ``fobs_x [T, B, 1]``), the stored
@@ -50,10 +51,12 @@ def filter_scan(transition: PFGRUCell, compatibility: CompatibilityFunction, tra
 
 
 def _float(t: torch.Tensor, value: float):
+    """``value`` as the C type of ``t``'s dtype (ctypes passes no float argument unconverted)."""
     return ctypes.c_double(value) if t.dtype == torch.float64 else ctypes.c_float(value)
 
 
 def _kernel(name: str, t: torch.Tensor):
+    """The C function ``name`` for ``t``'s dtype."""
     return getattr(pf_kernels(), f"{name}_{'f64' if t.dtype == torch.float64 else 'f32'}")
 
 
