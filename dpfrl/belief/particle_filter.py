@@ -396,10 +396,14 @@ class ParticleFilter(nn.Module):
         all_log_weights = torch.stack(log_weights)
         if per_step:
             all_features = torch.stack(features)
-        else:  # one summary over the T x B beliefs
-            hidden = self.transition.hidden(torch.stack(particles).flatten(0, 1))
-            all_features = self.summary(hidden, all_log_weights.flatten(0, 1)).unflatten(0, all_log_weights.shape[:2])
+        else:
+            all_features = self._summarise_steps(torch.stack(particles), all_log_weights)
         return belief, all_features, effective_sample_size(all_log_weights), stacked
+
+    def _summarise_steps(self, particles: torch.Tensor, log_weights: torch.Tensor) -> torch.Tensor:
+        """One summary over the T x B beliefs ``particles [T, B, K, S]``, ``log_weights [T, B, K]``: ``[T, B, F]``."""
+        hidden = self.transition.hidden(particles.flatten(0, 1))
+        return self.summary(hidden, log_weights.flatten(0, 1)).unflatten(0, log_weights.shape[:2])
 
     def _scan(self, belief: ParticleBelief, trans_ahead, fobs_ahead, episode_starts: torch.Tensor, noise: StepNoise):
         """:meth:`sequence` as one scan in C (dpfrl.belief.filter_scan), then one summary over all steps."""
@@ -407,8 +411,7 @@ class ParticleFilter(nn.Module):
         all_particles, all_log_weights = filter_scan(
             self.transition, self.compatibility, trans_ahead, fobs_ahead, noise, keep,  # type: ignore[arg-type]
             belief.particles, belief.log_weights, self.config.resample, self.config.alpha)
-        hidden = self.transition.hidden(all_particles.flatten(0, 1))
-        all_features = self.summary(hidden, all_log_weights.flatten(0, 1)).unflatten(0, all_log_weights.shape[:2])
+        all_features = self._summarise_steps(all_particles, all_log_weights)
         last = ParticleBelief(all_particles[-1], all_log_weights[-1])
         return last, all_features, effective_sample_size(all_log_weights), None
 
